@@ -1,0 +1,200 @@
+"""The SpaceInvaders Q-network and its frame preprocessing, shared by play and training.
+
+Everything that decides what the network sees lives here, so that `bot_6_dqn.py` (play) and
+`bot_6_train.py` (training) can never disagree:
+
+* each RGB frame of 210x160 pixels becomes one 84x84 grey uint8 image (`preprocess`);
+* the network sees the last 4 such images stacked (`FrameStack`); at the start of a game the
+  stack is filled with copies of the first image;
+* the network maps that stack to a distribution of returns for each action, represented by
+  `n_quantiles` quantiles (QR-DQN); the Q-value of an action is the mean of its quantiles,
+  and the agent acts by argmax of Q.
+
+Weights are stored as safetensors, with the network's shape and the preprocessing in the
+file's metadata and in a small JSON file beside it. Nothing is ever unpickled.
+"""
+
+import json
+import os
+import tempfile
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+import bot_common
+
+FRAME_SIZE = 84  # frames are downsampled to 84x84, as the tutorial's model expected
+STACK = 4  # the last 4 frames are stacked, the tutorial's second input constraint
+FORMAT = "spaceinvaders-qrdqn-v1"  # identifies files written by this module
+PREPROCESSING = {
+    "frame_size": FRAME_SIZE,
+    "stack": STACK,
+    "colour": "grey (cv2.COLOR_RGB2GRAY)",
+    "resize": "cv2.INTER_AREA",
+    "stack_start": "first frame repeated",
+}
+
+
+class ModelError(bot_common.UserError):
+    """A model file that cannot be used; the message names the file and what to do."""
+
+
+def preprocess(rgb_frame):
+    """One 210x160x3 RGB frame -> one 84x84 grey uint8 image."""
+    grey = cv2.cvtColor(rgb_frame, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(grey, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
+
+
+class FrameStack:
+    """The last `STACK` preprocessed frames of each of `n` games, as one uint8 array [n, 4, 84, 84]."""
+
+    def __init__(self, n):
+        self.frames = np.zeros((n, STACK, FRAME_SIZE, FRAME_SIZE), dtype=np.uint8)
+
+    def reset(self, i, frame):
+        """Game i starts: every slot holds its first frame."""
+        self.frames[i] = frame
+
+    def push(self, frames, rows=None):
+        """Append frames[k] to game k's stack: every game, or those where the mask `rows` is True."""
+        if rows is None:
+            self.frames[:, :-1] = self.frames[:, 1:]
+            self.frames[:, -1] = frames
+        else:
+            self.frames[rows, :-1] = self.frames[rows, 1:]
+            self.frames[rows, -1] = frames[rows]
+
+    @property
+    def newest(self):
+        return self.frames[:, -1]
+
+
+class QNetwork(nn.Module):
+    """The Nature DQN torso with a quantile head: uint8 [B, 4, 84, 84] -> quantiles [B, A, N]."""
+
+    def __init__(self, n_actions, n_quantiles):
+        super().__init__()
+        self.n_actions = n_actions
+        self.n_quantiles = n_quantiles
+        self.torso = nn.Sequential(
+            nn.Conv2d(STACK, 32, kernel_size=8, stride=4), nn.ReLU(inplace=True),
+            nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(inplace=True),
+            nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(inplace=True),
+            nn.Flatten(),
+            nn.Linear(64 * 7 * 7, 512), nn.ReLU(inplace=True),
+        )
+        self.head = nn.Linear(512, n_actions * n_quantiles)
+        # channels_last runs the convolutions about twice as fast on CPUs
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, frames):
+        # the layout change is cheaper on the uint8 frames than on their float copy
+        x = frames.contiguous(memory_format=torch.channels_last).float().div_(255.0)
+        return self.head(self.torso(x)).view(-1, self.n_actions, self.n_quantiles)
+
+    def q_values(self, frames):
+        """Q(s, a): the mean of the return quantiles, [B, A]."""
+        return self.forward(frames).mean(dim=2)
+
+    def config(self):
+        return {"n_actions": self.n_actions, "n_quantiles": self.n_quantiles}
+
+
+def parameter_count(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+def atomic_write(path, write):
+    """Call write(tmp_path), then rename over `path`: readers never see a half-written file."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make shared model files unreadable
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def card_path(model_path):
+    """The JSON file that describes a model: same name, .json instead of .safetensors."""
+    return os.path.splitext(model_path)[0] + ".json"
+
+
+def save_model(network, path, card):
+    """Write the weights (safetensors) and their card (JSON) atomically."""
+    from safetensors.torch import save_file
+
+    card = dict(card, format=FORMAT, network=network.config(), preprocessing=PREPROCESSING)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
+    metadata = {"format": FORMAT, "network": json.dumps(network.config())}
+    atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
+    write_card(path, card)
+
+
+def write_card(model_path, card):
+    text = json.dumps(card, indent=2, sort_keys=True) + "\n"
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    atomic_write(card_path(model_path), write)
+
+
+def read_card(model_path):
+    """The model's JSON card, or {} when there is none or it is unreadable."""
+    try:
+        with open(card_path(model_path)) as f:
+            card = json.load(f)
+        return card if isinstance(card, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def load_model(path, device="cpu"):
+    """Load a network saved by `save_model`. Raises ModelError with a one-line explanation."""
+    from safetensors import SafetensorError, safe_open
+
+    hint = "train one with bot_6_train.py, or pass --model models/SpaceInvaders-v0.safetensors"
+    if not os.path.isfile(path):
+        raise ModelError(f"model file {path} not found: {hint}")
+    try:
+        with safe_open(path, framework="pt", device="cpu") as f:
+            metadata = f.metadata() or {}
+            tensors = {key: f.get_tensor(key) for key in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as error:
+        raise ModelError(
+            f"{path} is not a readable safetensors model ({str(error).splitlines()[0][:80]}); "
+            f"it may be truncated or of another format: {hint}"
+        ) from None
+    if metadata.get("format") != FORMAT:
+        raise ModelError(f"{path} is a safetensors file but not a {FORMAT} model: {hint}")
+    try:
+        config = json.loads(metadata["network"])
+        network = QNetwork(int(config["n_actions"]), int(config["n_quantiles"]))
+    except (KeyError, ValueError, TypeError):
+        raise ModelError(f"{path} has no valid network description in its metadata: {hint}") from None
+    expected = network.state_dict()
+    if set(tensors) != set(expected) or any(tensors[k].shape != expected[k].shape for k in expected):
+        raise ModelError(f"{path} holds tensors whose names or shapes do not match the network: {hint}")
+    network.load_state_dict(tensors)
+    network.eval()
+    return network.to(device)
+
+
+def pick_device(name):
+    """'auto' -> cuda when available, else cpu; 'cuda' without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise bot_common.UserError("--device cuda was asked for, but torch sees no CUDA GPU")
+    return torch.device(name)

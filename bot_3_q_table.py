@@ -1,0 +1,65 @@
+"""Bot 3 -- a Q-table learns FrozenLake (the tutorial's Step 3)."""
+
+import numpy as np
+
+import bot_common
+
+NUM_EPISODES = 4000  # training episodes
+DISCOUNT_FACTOR = 0.8  # how much a reward one step later is worth
+LEARNING_RATE = 0.9  # how far each update moves Q[s, a] towards its target
+REPORT_EVERY = 500  # episodes between report lines
+
+
+def train(env, episodes=NUM_EPISODES, discount_factor=DISCOUNT_FACTOR, learning_rate=LEARNING_RATE,
+          rng=None, report_every=REPORT_EVERY, on_episode=None):
+    """Tabular Q-learning; return (episode rewards, Q table).
+
+    Q[s, a] <- (1 - lr) Q[s, a] + lr (r + discount * max_a' Q[s', a'])
+
+    where the max term is dropped when s' ends the episode by termination (a hole or the
+    goal), but kept when the time limit truncates it. Actions are argmax_a (Q[s, a] + noise),
+    noise uniform in [0, 1) / episode^2: exploration fades quadratically.
+    on_episode(episode, q_table) is called after each episode (q_table() gives Q now).
+    """
+    rng = rng if rng is not None else np.random.default_rng()
+    n_actions = env.action_space.n
+    q = np.zeros((env.observation_space.n, n_actions))
+    rewards = []
+    for episode in range(1, episodes + 1):
+        state, _ = env.reset()
+        episode_reward = 0.0
+        while True:
+            noise = rng.random(n_actions) / episode**2
+            action = int(np.argmax(q[state] + noise))
+            state2, reward, terminated, truncated, _ = env.step(action)
+            target = reward + (0.0 if terminated else discount_factor * q[state2].max())
+            q[state, action] = (1 - learning_rate) * q[state, action] + learning_rate * target
+            episode_reward += reward
+            state = state2
+            if terminated or truncated:
+                break
+        rewards.append(episode_reward)
+        if report_every and episode % report_every == 0:
+            bot_common.print_report(rewards, episode)
+        if on_episode:
+            on_episode(episode, lambda: q)
+    return rewards, q
+
+
+def main(argv=None):
+    parser = bot_common.frozen_lake_parser(__doc__, NUM_EPISODES)
+    parser.add_argument("--discount-factor", type=bot_common.probability, default=DISCOUNT_FACTOR,
+                        help="discount factor (default %(default)s)")
+    parser.add_argument("--learning-rate", type=bot_common.probability, default=LEARNING_RATE,
+                        help="learning rate (default %(default)s)")
+    args = parser.parse_args(argv)
+    rng = bot_common.seed_everything(args.seed)
+    env = bot_common.make_frozen_lake(args.map, args.slippery)
+    bot_common.seed_env(env, args.seed)
+    rewards, q = train(env, args.episodes, args.discount_factor, args.learning_rate, rng, args.report_every)
+    bot_common.print_report(rewards, -1)
+    bot_common.print_greedy_success(env, q)
+
+
+if __name__ == "__main__":
+    main()

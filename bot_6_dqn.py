@@ -1,0 +1,154 @@
+"""Bot 6 -- a deep Q-network, trained by bot_6_train.py, plays SpaceInvaders from pixels."""
+
+import os
+import time
+
+import numpy as np
+import torch
+
+import atari_model
+import bot_common
+
+ENV_ID = "SpaceInvaders-v0"  # the tutorial's game: sticky actions 0.25, 2-4 frames per step
+MODEL_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "models", "SpaceInvaders-v0.safetensors")
+NUM_EPISODES = 10  # full games, all lives
+EVAL_EPSILON = 0.01  # a random action 1% of the time, the usual evaluation setting for Atari
+MAX_PARALLEL = 16  # games played side by side, one forward pass for all of them
+VIDEO_FPS = 20  # one video frame per agent step (2-4 emulator frames)
+
+
+def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="cpu",
+         max_steps=None, record=None, on_game_end=None):
+    """Play `episodes` full games side by side; return (scores in game order, frames played).
+
+    Game k is played by env slot k % parallel; each slot is seeded once, with seed + slot.
+    max_steps caps the agent steps of one game (its score so far counts). record: a path
+    for a video of game 0. on_game_end(game, score) is called as each game ends.
+    """
+    rng = np.random.default_rng(seed)
+    envs = [bot_common.make_env(env_id) for _ in range(min(episodes, MAX_PARALLEL))]
+    n_actions = envs[0].action_space.n
+    if network.n_actions != n_actions:
+        raise atari_model.ModelError(
+            f"the model has {network.n_actions} actions but {env_id} has {n_actions}: pick its own --env")
+    stack = atari_model.FrameStack(len(envs))
+    game_of = list(range(len(envs)))  # which game each slot is playing
+    scores = [0.0] * episodes
+    steps = [0] * len(envs)
+    video = []
+    for slot, env in enumerate(envs):
+        obs, _ = bot_common.seed_env(env, seed + slot)
+        stack.reset(slot, atari_model.preprocess(obs))
+        if slot == 0 and record:
+            video.append(obs)
+    next_game = len(envs)
+    active = list(range(len(envs)))
+    frames = 0
+    while active:
+        with torch.no_grad():
+            q = network.q_values(torch.from_numpy(stack.frames[active]).to(device))
+        actions = q.argmax(dim=1).cpu().numpy()
+        explore = rng.random(len(active)) < epsilon
+        actions[explore] = rng.integers(n_actions, size=int(explore.sum()))
+        still_active = []
+        for slot, action in zip(active, actions):
+            env = envs[slot]
+            obs, reward, terminated, truncated, info = env.step(int(action))
+            game = game_of[slot]
+            scores[game] += reward
+            steps[slot] += 1
+            if record and game == 0:
+                video.append(obs)
+            capped = max_steps is not None and steps[slot] >= max_steps
+            if terminated or truncated or capped:
+                frames += info["episode_frame_number"]
+                if on_game_end:
+                    on_game_end(game, scores[game])
+                if next_game >= episodes:
+                    continue
+                game_of[slot], next_game, steps[slot] = next_game, next_game + 1, 0
+                obs, _ = env.reset()
+                stack.reset(slot, atari_model.preprocess(obs))
+            else:
+                stack.frames[slot, :-1] = stack.frames[slot, 1:]
+                stack.frames[slot, -1] = atari_model.preprocess(obs)
+            still_active.append(slot)
+        active = still_active
+    for env in envs:
+        env.close()
+    if record:
+        write_video(record, video)
+    return scores, frames
+
+
+def write_video(path, rgb_frames):
+    """Write RGB frames as .mp4/.avi (cv2.VideoWriter) or .gif (cv2.imwriteanimation)."""
+    import cv2
+
+    bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in rgb_frames]
+    extension = os.path.splitext(path)[1].lower()
+    if extension == ".gif":
+        animation = cv2.Animation()
+        animation.frames = bgr
+        animation.durations = [1000 // VIDEO_FPS] * len(bgr)
+        atari_model.atomic_write(path, lambda tmp: cv2.imwriteanimation(tmp, animation))
+        return
+    fourcc = {".mp4": "mp4v", ".avi": "MJPG"}[extension]
+    height, width = bgr[0].shape[:2]
+
+    def write(tmp):
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*fourcc), VIDEO_FPS, (width, height))
+        for frame in bgr:
+            writer.write(frame)
+        writer.release()
+
+    atari_model.atomic_write(path, write)
+
+
+def parse_args(argv):
+    parser = bot_common.make_parser(__doc__, NUM_EPISODES)
+    parser.add_argument("--model", default=MODEL_PATH, help="safetensors weights (default: %(default)s)")
+    parser.add_argument("--env", default=ENV_ID, help="Atari environment id (default %(default)s)")
+    parser.add_argument("--epsilon", type=bot_common.probability, default=EVAL_EPSILON,
+                        help="probability of a random action at each step (default %(default)s)")
+    parser.add_argument("--max-steps", type=bot_common.positive_int, default=None,
+                        help="end each game after this many agent steps (default: play to the end)")
+    parser.add_argument("--record", metavar="PATH", default=None,
+                        help="write a video of the first game (.mp4, .avi or .gif)")
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                        help="where the network runs (default auto: cuda when present)")
+    parser.add_argument("--save-score", action="store_true",
+                        help="write the measured mean and standard deviation into the model's JSON card")
+    args = parser.parse_args(argv)
+    if args.record and os.path.splitext(args.record)[1].lower() not in (".mp4", ".avi", ".gif"):
+        parser.error("--record needs a path ending in .mp4, .avi or .gif")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    bot_common.seed_everything(args.seed)
+    try:
+        device = atari_model.pick_device(args.device)
+        network = atari_model.load_model(args.model, device)
+        bot_common.check_env_id(args.env)
+        start = time.perf_counter()
+        scores, frames = play(network, args.episodes, args.seed, args.env, args.epsilon, device,
+                              args.max_steps, args.record,
+                              on_game_end=lambda game, score: print("Reward: %d" % score, flush=True))
+    except bot_common.UserError as error:
+        bot_common.fail(str(error))
+    seconds = time.perf_counter() - start
+    print("Average reward: %.2f" % (sum(scores) / len(scores)))
+    print("Played %d frames in %.1f s: %.0f frames/s" % (frames, seconds, frames / seconds))
+    if args.save_score:
+        card = atari_model.read_card(args.model)
+        card["score"] = {"env": args.env, "games": args.episodes, "seed": args.seed,
+                         "epsilon": args.epsilon, "mean": round(float(np.mean(scores)), 2),
+                         "std": round(float(np.std(scores)), 2), "min": min(scores), "max": max(scores)}
+        atari_model.write_card(args.model, card)
+    return scores
+
+
+if __name__ == "__main__":
+    main()

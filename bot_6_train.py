@@ -1,0 +1,525 @@
+"""Bot 6, training -- how the SpaceInvaders network in models/ was made: QR-DQN with replay and a target network.
+
+The tutorial's two fixes for deep Q-learning are both here: a replay buffer (train on random
+past transitions, not on the correlated stream of the last few) and a target network (a frozen
+copy that computes the labels, refreshed every TARGET_UPDATE updates). On top of them:
+
+* a distributional head (QR-DQN): the network predicts N quantiles of the return of each
+  action and is trained with the quantile Huber loss; Q(s, a) is their mean;
+* n-step returns: G = r_t + g r_{t+1} + ... + g^{n-1} r_{t+n-1} + g^n max_a Q_target(s_{t+n}, a);
+* a lost life ends the return for learning (no bootstrap), though the game goes on; the game
+  score that is logged is the raw one, the rewards used for learning are clipped to -1, 0, +1;
+* bootstrapping stops on termination only: transitions whose n steps cross a truncation are
+  never sampled, since the state that would follow is not stored.
+
+Training plays `SpaceInvaders-v0`, the environment bot_6 plays (sticky actions 0.25, 2-4 frames
+per step), through gymnasium's vector API, with the preprocessing of atari_model.
+"""
+
+import argparse
+import csv
+import json
+import os
+import platform
+import random
+import signal
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import atari_model
+import bot_6_dqn
+import bot_common
+
+# --- hyperparameters (every one is also an option: --learning-rate, --n-step, ...) ------------
+STEPS = 10_000_000  # environment steps (agent decisions) in all, about 3 emulator frames each
+NUM_ENVS = 8  # games played side by side while collecting experience
+BUFFER_SIZE = 1_000_000  # transitions kept for replay (7 KB each: one 84x84 frame and a few bytes)
+BATCH_SIZE = 64  # transitions per gradient update
+TRAIN_EVERY = 16  # environment steps per gradient update: each transition is replayed 4 times
+LEARNING_STARTS = 20_000  # environment steps stored (after each start or resume) before learning
+LEARNING_RATE = 1e-4  # Adam
+ADAM_EPS = 0.01 / 64  # Adam's epsilon as in the QR-DQN paper: 0.01 / batch size
+GAMMA = 0.99  # discount factor
+N_STEP = 3  # steps of real reward before bootstrapping from the target network
+N_QUANTILES = 50  # quantiles of the return distribution per action
+TARGET_UPDATE = 1000  # gradient updates between copies of the online network into the target
+EPSILON_START, EPSILON_END = 1.0, 0.01  # exploration: probability of a random action ...
+EPSILON_STEPS = 250_000  # ... decayed linearly over this many environment steps
+MAX_GRAD_NORM = 10.0  # gradient clipping
+EVAL_EVERY = 250_000  # environment steps between evaluations on the play environment
+EVAL_GAMES = 8  # full games per evaluation
+LOG_EVERY = 10_000  # environment steps between rows of train_log.csv
+CHECKPOINT_MINUTES = 5.0  # minutes between checkpoints
+OUT_DIR = "models"
+MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NAME.safetensors
+
+# Options that fix the run: read back from the checkpoint on --resume, never changed by it.
+RUN_OPTIONS = ("env", "seed", "num_envs", "buffer_size", "batch_size", "train_every", "learning_starts",
+               "learning_rate", "adam_eps", "gamma", "n_step", "n_quantiles", "target_update",
+               "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
+               "eval_games", "log_every", "model_name")
+TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
+                "loss", "steps_per_s"]
+EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
+
+
+class ReplayBuffer:
+    """One ring buffer per game of the vector env, each frame stored once.
+
+    Slot i of game e holds the newest frame o_i of state s_i, the action a_i taken there, the
+    clipped reward r_i, `terminal` (no bootstrapping after this step: game over or a lost life)
+    and `first` (o_i is the first frame of a game). The stack of 4 frames of s_i is rebuilt
+    from slots i-3..i, repeating the game's first frame where the stack would reach into the
+    game before: exactly what FrameStack shows the network while playing.
+    """
+
+    def __init__(self, n_envs, capacity, n_step, gamma, rng):
+        self.capacity = max(capacity // n_envs, n_step + atari_model.STACK + 1)
+        shape = (n_envs, self.capacity)
+        self.frames = np.zeros(shape + (atari_model.FRAME_SIZE,) * 2, dtype=np.uint8)
+        self.actions = np.zeros(shape, dtype=np.uint8)
+        self.rewards = np.zeros(shape, dtype=np.float32)
+        self.terminal = np.zeros(shape, dtype=bool)
+        self.first = np.zeros(shape, dtype=bool)
+        self.n_envs, self.n_step, self.gamma, self.rng = n_envs, n_step, gamma, rng
+        self.pos = 0  # the slot written next, the same for every game
+        self.size = 0  # slots written per game
+
+    def add(self, frames, first, actions, rewards, terminal):
+        p = self.pos
+        self.frames[:, p] = frames
+        self.first[:, p] = first
+        self.actions[:, p] = actions
+        self.rewards[:, p] = rewards
+        self.terminal[:, p] = terminal
+        self.pos = (p + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def can_sample(self):
+        return self.size - 1 - self.n_step >= (atari_model.STACK - 1 if self.size == self.capacity else 0)
+
+    def stacks(self, games, slots):
+        """The 4-frame stacks of states (games[k], slots[k]): uint8 [B, 4, 84, 84]."""
+        positions = [slots]
+        for _ in range(atari_model.STACK - 1):
+            newest = positions[-1]
+            positions.append(np.where(self.first[games, newest], newest, (newest - 1) % self.capacity))
+        return self.frames[games[:, None], np.stack(positions[::-1], axis=1)]
+
+    def sample(self, batch_size):
+        """A batch of n-step transitions: (states, actions, returns, discounts, next_states)."""
+        full = self.size == self.capacity
+        oldest = self.pos if full else 0
+        low = atari_model.STACK - 1 if full else 0  # older slots' stacks may be overwritten
+        high = self.size - 1 - self.n_step  # slot i + n must already be written
+        games, slots, returns, discounts = [], [], [], []
+        found = 0
+        while found < batch_size:
+            g = self.rng.integers(self.n_envs, size=batch_size)
+            i = (oldest + self.rng.integers(low, high + 1, size=batch_size)) % self.capacity
+            ret = np.zeros(batch_size, dtype=np.float32)
+            alive = np.ones(batch_size, dtype=bool)
+            valid = np.ones(batch_size, dtype=bool)
+            for k in range(self.n_step):
+                j = (i + k) % self.capacity
+                ret += alive * self.gamma**k * self.rewards[g, j]
+                ends = self.terminal[g, j]
+                # a new game starts without a terminal step: truncation, nothing to bootstrap from
+                valid &= ~(alive & ~ends & self.first[g, (j + 1) % self.capacity])
+                alive &= ~ends
+            games.append(g[valid]); slots.append(i[valid]); returns.append(ret[valid])
+            discounts.append((alive * self.gamma**self.n_step).astype(np.float32)[valid])
+            found += int(valid.sum())
+        g, i = np.concatenate(games)[:batch_size], np.concatenate(slots)[:batch_size]
+        return (self.stacks(g, i), self.actions[g, i].astype(np.int64),
+                np.concatenate(returns)[:batch_size], np.concatenate(discounts)[:batch_size],
+                self.stacks(g, (i + self.n_step) % self.capacity))
+
+
+def quantile_huber_loss(predicted, target):
+    """QR-DQN loss between predicted quantiles [B, N] and target samples [B, N'].
+
+    L = mean_b sum_i mean_j |tau_i - 1{u_ij < 0}| * huber(u_ij),  u_ij = target_j - predicted_i,
+    with tau_i = (2i + 1) / 2N the quantile fractions that predicted_i estimates.
+    """
+    n = predicted.shape[1]
+    tau = (torch.arange(n, device=predicted.device, dtype=torch.float32) + 0.5) / n
+    u = target[:, None, :] - predicted[:, :, None]
+    huber = torch.where(u.abs() <= 1.0, 0.5 * u * u, u.abs() - 0.5)
+    weight = (tau[None, :, None] - (u.detach() < 0).float()).abs()
+    return (weight * huber).mean(dim=2).sum(dim=1).mean()
+
+
+def crossed(step, advance, every):
+    """How many multiples of `every` the step counter passed in its last advance."""
+    return step // every - (step - advance) // every
+
+
+def epsilon_at(step, args):
+    fraction = min(step / args.epsilon_steps, 1.0)
+    return args.epsilon_start + fraction * (args.epsilon_end - args.epsilon_start)
+
+
+def make_vector_env(env_id, n):
+    return gym.vector.SyncVectorEnv([lambda: bot_common.make_env(env_id) for _ in range(n)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def hardware():
+    cpu = platform.processor() or platform.machine()
+    if torch.cuda.is_available():
+        return f"{torch.cuda.get_device_name(0)} + {os.cpu_count()} CPU cores"
+    return f"{os.cpu_count()} CPU cores ({cpu}), no GPU"
+
+
+class Run:
+    """The files of one training run in --out: checkpoint, logs, curve, best model."""
+
+    def __init__(self, out, model_name):
+        self.out = out
+        self.checkpoint = os.path.join(out, "checkpoint.pt")
+        self.train_log = os.path.join(out, "train_log.csv")
+        self.eval_log = os.path.join(out, "eval_log.csv")
+        self.curve = os.path.join(out, "learning_curve.png")
+        self.model = os.path.join(out, model_name + ".safetensors")
+
+    def start_logs(self, step):
+        """Keep log rows up to `step` (the checkpoint's): the curve stays continuous over resumes."""
+        for path, fields in ((self.train_log, TRAIN_FIELDS), (self.eval_log, EVAL_FIELDS)):
+            rows = []
+            if os.path.exists(path):
+                with open(path, newline="") as f:
+                    rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+
+            def write(tmp, rows=rows, fields=fields):
+                with open(tmp, "w", newline="") as f:
+                    writer = csv.DictWriter(f, fieldnames=fields)
+                    writer.writeheader()
+                    writer.writerows(rows)
+
+            atari_model.atomic_write(path, write)
+
+    def append(self, path, fields, row):
+        with open(path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=fields).writerow(row)
+
+    def plot(self):
+        plot_curve(self.train_log, self.eval_log, self.curve)
+
+
+def plot_curve(train_log, eval_log, png):
+    """Game score against emulator frames (bottom axis) and training hours (top axis)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def read(path):
+        with open(path, newline="") as f:
+            return [r for r in csv.DictReader(f) if r["score_mean"] != ""]
+
+    train, evals = read(train_log), read(eval_log)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    if train:
+        ax.plot([float(r["frames"]) / 1e6 for r in train], [float(r["score_mean"]) for r in train],
+                color="tab:blue", alpha=0.5, linewidth=1, label="training games (epsilon-greedy)")
+    if evals:
+        x = np.array([float(r["frames"]) / 1e6 for r in evals])
+        mean = np.array([float(r["score_mean"]) for r in evals])
+        std = np.array([float(r["score_std"]) for r in evals])
+        ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({evals[-1]['games']} games, mean)")
+        ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
+    rows = train or evals
+    if rows and float(rows[-1]["frames"]) > 0:
+        frames_per_hour = float(rows[-1]["frames"]) / 1e6 / max(float(rows[-1]["hours"]), 1e-9)
+        top = ax.secondary_xaxis("top", functions=(lambda f: f / frames_per_hour,
+                                                   lambda h: h * frames_per_hour))
+        top.set_xlabel("training hours")
+    ax.set_xlabel("emulator frames (millions)")
+    ax.set_ylabel("game score (all lives)")
+    ax.set_title("SpaceInvaders-v0, QR-DQN")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    atari_model.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    plt.close(fig)
+
+
+def save_checkpoint(run, state):
+    atari_model.atomic_write(run.checkpoint, lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(path):
+    if not os.path.isfile(path):
+        raise bot_common.UserError(f"--resume: no checkpoint at {path}; start a run without --resume first")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(state, dict) or state.get("format") != "bot_6_train-checkpoint-v1":
+            raise ValueError("not a checkpoint of bot_6_train.py")
+    except Exception as error:  # torch raises many kinds for a damaged file
+        raise bot_common.UserError(f"--resume: {path} is not a readable checkpoint ({str(error).splitlines()[0][:80]}); "
+                         "start a new run in another --out") from None
+    return state
+
+
+def train(args):
+    """Train a QR-DQN on args.env; return the path of the best model.
+
+    Order of steps: (1) seed and build everything, or restore it all from the checkpoint;
+    (2) each vector step: act epsilon-greedily, step the games, store the transition, update
+    the network every TRAIN_EVERY steps and the target network every TARGET_UPDATE updates;
+    (3) every LOG_EVERY steps a CSV row, every EVAL_EVERY steps an evaluation on the play
+    environment (the best model is kept), every CHECKPOINT_MINUTES a checkpoint;
+    (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint.
+    """
+    run = Run(args.out, args.model_name)
+    device = atari_model.pick_device(args.device)
+    torch.set_num_threads(args.threads)
+
+    # (1) build, or restore
+    state = load_checkpoint(run.checkpoint) if args.resume else None
+    if state is not None:
+        for key in RUN_OPTIONS:
+            setattr(args, key, state["options"][key])
+    elif os.path.exists(run.checkpoint):
+        raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
+    rng = bot_common.seed_everything(args.seed)
+    envs = make_vector_env(args.env, args.num_envs)
+    n_actions = int(envs.single_action_space.n)
+    online = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
+    target = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
+    optimizer = torch.optim.Adam(online.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0,
+                "best_eval": -1.0, "evals": 0}
+    if state is not None:
+        online.load_state_dict(state["online"])
+        target.load_state_dict(state["target"])
+        optimizer.load_state_dict(state["optimizer"])
+        progress.update(state["progress"])
+        rng.bit_generator.state = state["rng_numpy"]
+        random.setstate(state["rng_python"])
+        torch.set_rng_state(state["rng_torch"])
+    else:
+        target.load_state_dict(online.state_dict())
+    target.eval()
+    run.start_logs(progress["step"])
+    if progress["step"] >= args.steps:
+        raise bot_common.UserError(f"the run in {args.out} is already at step {progress['step']}: "
+                         f"ask for more with --steps (now {args.steps})")
+    # each start gets fresh games: the replay buffer and the games in progress are not saved
+    env_seed = args.seed + 1000 * progress["starts"]
+    progress["starts"] += 1
+    replay = ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
+    stack = atari_model.FrameStack(args.num_envs)
+    envs.action_space.seed(env_seed)
+    obs, info = envs.reset(seed=env_seed)
+    for e in range(args.num_envs):
+        stack.reset(e, atari_model.preprocess(obs[e]))
+    first = np.ones(args.num_envs, dtype=bool)
+    lives = info["lives"].copy()
+    last_frame_number = info["frame_number"].copy()
+    scores = np.zeros(args.num_envs)
+    ended_scores, losses = [], []
+    stopping = []
+    handler = lambda signum, frame: stopping.append(signum)
+    previous_handlers = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def checkpoint():
+        progress["hours"] += (time.time() - clock[0]) / 3600
+        clock[0] = time.time()
+        save_checkpoint(run, {
+            "format": "bot_6_train-checkpoint-v1", "options": {k: getattr(args, k) for k in RUN_OPTIONS},
+            "progress": dict(progress), "online": online.state_dict(), "target": target.state_dict(),
+            "optimizer": optimizer.state_dict(), "rng_numpy": rng.bit_generator.state,
+            "rng_python": random.getstate(), "rng_torch": torch.get_rng_state()})
+
+    def card():
+        return {"env": args.env, "trained_steps": progress["step"], "trained_frames": progress["frames"],
+                "training_hours": round(progress["hours"], 3), "hardware": hardware(),
+                "algorithm": "QR-DQN, n-step returns, replay buffer, target network",
+                "training_options": {k: getattr(args, k) for k in RUN_OPTIONS},
+                "training_eval": {"games": args.eval_games, "mean": progress["best_eval"]}}
+
+    clock = [time.time()]
+    log_clock, log_step = time.time(), progress["step"]
+    last_checkpoint = time.time()
+    start_step = progress["step"]
+    bar = tqdm_bar(args, progress["step"])
+    try:
+        # (2) the step loop
+        while progress["step"] < args.steps and not stopping:
+            epsilon = epsilon_at(progress["step"], args)
+            actions = rng.integers(n_actions, size=args.num_envs)
+            if epsilon < 1.0:
+                with torch.no_grad():
+                    greedy = online.q_values(torch.from_numpy(stack.frames).to(device)).argmax(1).cpu().numpy()
+                actions = np.where(rng.random(args.num_envs) < epsilon, actions, greedy)
+            obs, rewards, terminated, truncated, info = envs.step(actions)
+            ended = terminated | truncated
+            life_lost = info["lives"] < lives
+            replay.add(stack.newest, first, actions, np.sign(rewards), terminated | life_lost)
+            scores += rewards
+            frame_number = info["frame_number"]
+            for e in np.flatnonzero(ended):  # the reset game's counter goes on from the final one
+                ended_scores.append(scores[e])
+                scores[e] = 0.0
+                progress["games"] += 1
+            progress["frames"] += int((frame_number - last_frame_number).sum())
+            last_frame_number = frame_number.copy()
+            lives = info["lives"].copy()
+            frames = np.stack([atari_model.preprocess(o) for o in obs])
+            stack.push(frames, ~ended)
+            for e in np.flatnonzero(ended):
+                stack.reset(e, frames[e])
+            first = ended
+            progress["step"] += args.num_envs
+            bar.update(args.num_envs)
+
+            if replay.size * args.num_envs >= args.learning_starts and replay.can_sample():
+                # one update per TRAIN_EVERY steps, whatever the number of games
+                for _ in range(crossed(progress["step"], args.num_envs, args.train_every)):
+                    losses.append(learn(online, target, optimizer, replay, args, device))
+                    progress["updates"] += 1
+                    if progress["updates"] % args.target_update == 0:
+                        target.load_state_dict(online.state_dict())
+
+            # (3) logs, evaluation, checkpoints
+            if crossed(progress["step"], args.num_envs, args.log_every):
+                now = time.time()
+                speed = (progress["step"] - log_step) / max(now - log_clock, 1e-9)
+                log_clock, log_step = now, progress["step"]
+                row = {"step": progress["step"], "frames": progress["frames"],
+                       "hours": round(progress["hours"] + (now - clock[0]) / 3600, 4),
+                       "games": progress["games"], "epsilon": round(epsilon, 4),
+                       "loss": round(float(np.mean(losses)), 5) if losses else "",
+                       "steps_per_s": round(speed, 1), "score_mean": "", "score_min": "", "score_max": ""}
+                if ended_scores:
+                    row.update(score_mean=round(float(np.mean(ended_scores)), 1),
+                               score_min=min(ended_scores), score_max=max(ended_scores))
+                    bar.set_postfix(score=row["score_mean"], refresh=False)
+                run.append(run.train_log, TRAIN_FIELDS, row)
+                ended_scores, losses = [], []
+            if crossed(progress["step"], args.num_envs, args.eval_every):
+                evaluate(online, args, progress, run, card, clock, device)
+            if time.time() - last_checkpoint > args.checkpoint_minutes * 60:
+                checkpoint()
+                last_checkpoint = time.time()
+    finally:
+        # (4) whatever happened, the progress so far is kept
+        bar.close()
+        envs.close()
+        if progress["step"] > start_step:
+            checkpoint()
+            run.plot()
+        for s, h in previous_handlers.items():
+            signal.signal(s, h)
+    if stopping:
+        raise KeyboardInterrupt(progress["step"])
+    if not os.path.exists(run.model):  # a run too short to reach an evaluation still leaves a model
+        evaluate(online, args, progress, run, card, clock, device)
+    return run.model
+
+
+def learn(online, target, optimizer, replay, args, device):
+    """One gradient step on the quantile Huber loss of a replayed n-step batch."""
+    states, actions, returns, discounts, next_states = replay.sample(args.batch_size)
+    to = lambda a: torch.from_numpy(a).to(device)
+    with torch.no_grad():
+        next_quantiles = target(to(next_states))
+        best = next_quantiles.mean(dim=2).argmax(dim=1)
+        rows = torch.arange(len(best), device=device)
+        target_quantiles = to(returns)[:, None] + to(discounts)[:, None] * next_quantiles[rows, best]
+    predicted = online(to(states))[rows, to(actions)]
+    loss = quantile_huber_loss(predicted, target_quantiles)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(online.parameters(), args.max_grad_norm)
+    optimizer.step()
+    return loss.item()
+
+
+def evaluate(online, args, progress, run, card, clock, device):
+    """Play EVAL_GAMES full games on the play environment; keep the model if it is the best yet."""
+    online.eval()
+    scores, _ = bot_6_dqn.play(online, args.eval_games, seed=10_000 + progress["evals"], env_id=args.env,
+                               device=device)
+    online.train()
+    progress["evals"] += 1
+    mean = float(np.mean(scores))
+    hours = progress["hours"] + (time.time() - clock[0]) / 3600
+    run.append(run.eval_log, EVAL_FIELDS, {
+        "step": progress["step"], "frames": progress["frames"], "hours": round(hours, 4),
+        "games": len(scores), "score_mean": round(mean, 1), "score_std": round(float(np.std(scores)), 1),
+        "score_min": min(scores), "score_max": max(scores)})
+    print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
+          f"(best so far {max(mean, progress['best_eval']):.1f})", file=sys.stderr, flush=True)
+    if mean > progress["best_eval"] or not os.path.exists(run.model):
+        progress["best_eval"] = max(mean, progress["best_eval"])
+        atari_model.save_model(online, run.model, dict(card(), training_hours=round(hours, 3)))
+    run.plot()
+
+
+def tqdm_bar(args, initial):
+    from tqdm import tqdm
+
+    return tqdm(total=args.steps, initial=initial, unit="step", dynamic_ncols=True,
+                mininterval=1.0 if sys.stderr.isatty() else 30.0, desc="training")
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    pos, nonneg, posf, prob = (bot_common.positive_int, bot_common.non_negative_int,
+                               bot_common.positive_float, bot_common.probability)
+    add = parser.add_argument
+    add("--steps", type=pos, default=STEPS, help="environment steps in all (the run's total, also on --resume)")
+    add("--out", default=OUT_DIR, help="folder for the checkpoint, logs, curve and best model")
+    add("--resume", action="store_true", help="continue the run whose checkpoint is in --out")
+    add("--threads", type=pos, default=2, help="CPU threads for torch")
+    add("--seed", type=bot_common.seed_int, default=0, help="seed for every random number generator")
+    add("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where the network runs")
+    add("--env", default=bot_6_dqn.ENV_ID, help="Atari environment id to train and evaluate on")
+    add("--model-name", default=MODEL_NAME, help="file name (without .safetensors) of the best model")
+    add("--num-envs", type=pos, default=NUM_ENVS, help="games played side by side")
+    add("--buffer-size", type=pos, default=BUFFER_SIZE, help="replay buffer size in transitions")
+    add("--batch-size", type=pos, default=BATCH_SIZE, help="transitions per gradient update")
+    add("--train-every", type=pos, default=TRAIN_EVERY, help="environment steps per gradient update")
+    add("--learning-starts", type=nonneg, default=LEARNING_STARTS, help="steps stored before learning")
+    add("--learning-rate", type=posf, default=LEARNING_RATE, help="Adam's learning rate")
+    add("--adam-eps", type=posf, default=ADAM_EPS, help="Adam's epsilon")
+    add("--gamma", type=prob, default=GAMMA, help="discount factor")
+    add("--n-step", type=pos, default=N_STEP, help="steps of reward before bootstrapping")
+    add("--n-quantiles", type=pos, default=N_QUANTILES, help="quantiles per action")
+    add("--target-update", type=pos, default=TARGET_UPDATE, help="gradient updates between target copies")
+    add("--epsilon-start", type=prob, default=EPSILON_START, help="initial exploration probability")
+    add("--epsilon-end", type=prob, default=EPSILON_END, help="final exploration probability")
+    add("--epsilon-steps", type=pos, default=EPSILON_STEPS, help="steps over which exploration decays")
+    add("--max-grad-norm", type=posf, default=MAX_GRAD_NORM, help="gradient clipping norm")
+    add("--eval-every", type=pos, default=EVAL_EVERY, help="steps between evaluations")
+    add("--eval-games", type=pos, default=EVAL_GAMES, help="games per evaluation")
+    add("--log-every", type=pos, default=LOG_EVERY, help="steps between rows of train_log.csv")
+    add("--checkpoint-minutes", type=posf, default=CHECKPOINT_MINUTES, help="minutes between checkpoints")
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    try:
+        bot_common.check_env_id(args.env)
+        model = train(args)
+    except bot_common.UserError as error:
+        bot_common.fail(str(error))
+    except KeyboardInterrupt as stop:
+        step = stop.args[0] if stop.args else "?"
+        bot_common.fail(f"interrupted at step {step}: checkpoint saved in {args.out}; "
+                        f"continue with: python bot_6_train.py --out {args.out} --resume", code=130)
+    print(f"best model: {model}")
+    print(json.dumps(atari_model.read_card(model).get("training_eval", {})))
+
+
+if __name__ == "__main__":
+    main()

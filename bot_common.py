@@ -1,0 +1,221 @@
+"""What every bot shares: seeding, the tutorial's report lines, common options, exact FrozenLake evaluation."""
+
+import argparse
+import random
+import sys
+
+import numpy as np
+
+FROZEN_LAKE_IDS = {"4x4": "FrozenLake-v1", "8x8": "FrozenLake8x8-v1"}  # 100 and 200 steps per episode
+
+class UserError(Exception):
+    """Bad input from the user: reported as one line on stderr, with a non-zero exit."""
+
+
+REPORT = "100-ep Average: %.2f . Best 100-ep Average: %.2f . Average: %.2f (Episode %d)"
+
+
+# --- seeding ---------------------------------------------------------------------------------
+
+def seed_everything(seed):
+    """Seed Python's `random`, numpy's global generator and torch; return a numpy Generator.
+
+    torch is seeded when the script uses it: the tabular bots do not pay for importing it.
+    """
+    random.seed(seed)
+    np.random.seed(seed)
+    if "torch" in sys.modules:
+        sys.modules["torch"].manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def seed_env(env, seed):
+    """Seed an environment the gymnasium way: one reset(seed=...) and its action space."""
+    env.action_space.seed(seed)
+    return env.reset(seed=seed)
+
+
+# --- the tutorial's reports ----------------------------------------------------------------
+
+def report_line(rewards, episode):
+    """The tutorial's training report for the episode rewards so far (any number >= 1).
+
+    100-ep Average: mean of the last 100 episodes (of all of them while there are fewer);
+    Best 100-ep Average: the best mean over any 100 consecutive episodes, the last window
+    included (the single window of all episodes while there are fewer than 100);
+    Average: mean of all episodes.
+    """
+    rewards = np.asarray(rewards, dtype=float)
+    window = min(100, len(rewards))
+    sums = np.convolve(rewards, np.ones(window), mode="valid")
+    return REPORT % (rewards[-window:].mean(), sums.max() / window, rewards.mean(), episode)
+
+
+def print_report(rewards, episode):
+    print(report_line(rewards, episode), flush=True)
+
+
+def print_game_rewards(rewards):
+    """The Atari bots' closing line, after one `Reward: N` line per game."""
+    print("Average reward: %.2f" % (sum(rewards) / len(rewards)))
+
+
+# --- FrozenLake: environments and exact evaluation --------------------------------------------
+
+def make_frozen_lake(map_name="4x4", slippery=True):
+    """FrozenLake-v1 (4x4, 100 steps) or FrozenLake8x8-v1 (8x8, 200 steps)."""
+    return make_env(FROZEN_LAKE_IDS[map_name], is_slippery=slippery)
+
+
+def _success_within_limit(env, choose):
+    """P(reaching the goal from the start within the step limit), by backward induction.
+
+    success_k(s) = sum over (p, s', r, terminated) in P[s][a] of p * (1 if r > 0 else
+    (0 if terminated else success_{k-1}(s'))), with a = choose(s, success_{k-1}), success_0 = 0.
+    """
+    model = env.unwrapped.P
+    n_states = env.observation_space.n
+    n_actions = env.action_space.n
+    # transition[s, a, s'] probability and goal[s, a] probability of stepping onto the goal
+    transition = np.zeros((n_states, n_actions, n_states))
+    goal = np.zeros((n_states, n_actions))
+    for s in range(n_states):
+        for a in range(n_actions):
+            for p, s2, r, terminated in model[s][a]:
+                if r > 0:
+                    goal[s, a] += p
+                elif not terminated:
+                    transition[s, a, s2] += p
+    success = np.zeros(n_states)
+    for _ in range(env.spec.max_episode_steps):
+        success = choose(goal + transition @ success)
+    start = np.flatnonzero(env.unwrapped.initial_state_distrib)
+    return float(env.unwrapped.initial_state_distrib[start] @ success[start])
+
+
+def greedy_success(env, q_table):
+    """Exact probability that the greedy policy argmax_a Q[s, a] reaches the goal in time."""
+    policy = np.argmax(np.asarray(q_table), axis=1)
+    rows = np.arange(len(policy))
+    return _success_within_limit(env, lambda values: values[rows, policy])
+
+
+def optimal_success(env):
+    """The best any policy can do within the step limit (finite-horizon value iteration)."""
+    return _success_within_limit(env, lambda values: values.max(axis=1))
+
+
+def print_greedy_success(env, q_table):
+    print("Greedy policy success: %.3f (optimal: %.3f)" % (greedy_success(env, q_table), optimal_success(env)))
+
+
+def frozen_lake_parser(description, episodes):
+    """The FrozenLake bots' options: --episodes, --seed, --map, --no-slippery."""
+    parser = make_parser(description, episodes)
+    parser.add_argument("--map", choices=sorted(FROZEN_LAKE_IDS), default="4x4",
+                        help="lake size; 8x8 episodes last up to 200 steps, 4x4 up to 100 (default 4x4)")
+    parser.add_argument("--no-slippery", dest="slippery", action="store_false",
+                        help="make moves deterministic (the ice is slippery by default)")
+    parser.add_argument("--report-every", type=positive_int, default=500,
+                        help="episodes between report lines (default 500)")
+    return parser
+
+
+# --- command-line options --------------------------------------------------------------------
+
+def positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def non_negative_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
+def seed_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 0 <= value < 2**31:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 2**31-1, got {value}")
+    return value
+
+
+def positive_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def probability(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text}")
+    return value
+
+
+def make_parser(description, episodes):
+    """A parser with the options every bot has: --episodes and --seed."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--episodes", type=positive_int, default=episodes,
+                        help=f"number of episodes (games) to play (default {episodes})")
+    parser.add_argument("--seed", type=seed_int, default=0,
+                        help="seed for random, numpy, torch and the environment (default 0)")
+    return parser
+
+
+def fail(message, code=1):
+    """Print a one-line error on stderr and exit non-zero."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def register_atari():
+    """Make ale-py's games (SpaceInvaders-v0 among them) known to gymnasium."""
+    import gymnasium as gym
+
+    try:
+        import ale_py
+    except ImportError:
+        return
+    gym.register_envs(ale_py)
+
+
+def check_env_id(env_id):
+    """Raise UserError with a one-line message when gymnasium (with ale-py's games) lacks env_id."""
+    import gymnasium as gym
+
+    register_atari()
+    if env_id not in gym.registry:
+        raise UserError(f"unknown environment {env_id!r}: see gymnasium.registry for the ids on this install")
+
+
+def make_env(env_id, **kwargs):
+    """gym.make for the tutorial's environments, quiet about v0 being old: it is the tutorial's."""
+    import warnings
+
+    import gymnasium as gym
+
+    check_env_id(env_id)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*is out of date.*")
+        return gym.make(env_id, **kwargs)
