@@ -16,7 +16,6 @@ file's metadata and in a small JSON file beside it. Nothing is ever unpickled.
 
 import json
 import os
-import tempfile
 
 import cv2
 import numpy as np
@@ -106,24 +105,6 @@ def parameter_count(module):
     return sum(p.numel() for p in module.parameters())
 
 
-def atomic_write(path, write):
-    """Call write(tmp_path), then rename over `path`: readers never see a half-written file."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make shared model files unreadable
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def card_path(model_path):
     """The JSON file that describes a model: same name, .json instead of .safetensors."""
     return os.path.splitext(model_path)[0] + ".json"
@@ -136,7 +117,7 @@ def save_model(network, path, card):
     card = dict(card, format=FORMAT, network=network.config(), preprocessing=PREPROCESSING)
     tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
     metadata = {"format": FORMAT, "network": json.dumps(network.config())}
-    atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
+    bot_common.atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
     write_card(path, card)
 
 
@@ -147,7 +128,7 @@ def write_card(model_path, card):
         with open(tmp, "w") as f:
             f.write(text)
 
-    atomic_write(card_path(model_path), write)
+    bot_common.atomic_write(card_path(model_path), write)
 
 
 def read_card(model_path):

@@ -77,30 +77,16 @@ def train(env, episodes=NUM_EPISODES, discount_factor=DISCOUNT_FACTOR, learning_
             state = state2
             if terminated or truncated:
                 break
-        rewards.append(episode_reward)
-        if report_every and episode % report_every == 0:
-            bot_common.print_report(rewards, episode)
-        if on_episode:
-            on_episode(episode, lambda: model.w)
+        bot_common.end_episode(rewards, episode_reward, episode, report_every, on_episode, lambda: model.w)
     return rewards, model.w
 
 
 def main(argv=None):
-    parser = bot_common.frozen_lake_parser(__doc__, NUM_EPISODES)
-    parser.add_argument("--discount-factor", type=bot_common.probability, default=DISCOUNT_FACTOR,
-                        help="discount factor (default %(default)s)")
-    parser.add_argument("--learning-rate", type=bot_common.probability, default=LEARNING_RATE,
-                        help="how far labels move towards their targets (default %(default)s)")
+    parser = bot_common.frozen_lake_parser(__doc__, NUM_EPISODES, DISCOUNT_FACTOR, LEARNING_RATE)
     parser.add_argument("--w-lr", type=bot_common.probability, default=W_LR,
                         help="how far each refit moves the weights (default %(default)s)")
     args = parser.parse_args(argv)
-    rng = bot_common.seed_everything(args.seed)
-    env = bot_common.make_frozen_lake(args.map, args.slippery)
-    bot_common.seed_env(env, args.seed)
-    rewards, q = train(env, args.episodes, args.discount_factor, args.learning_rate, args.w_lr, rng,
-                       args.report_every)
-    bot_common.print_report(rewards, -1)
-    bot_common.print_greedy_success(env, q)
+    return bot_common.run_frozen_lake_bot(args, train, w_lr=args.w_lr)
 
 
 if __name__ == "__main__":

@@ -21,12 +21,13 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
          max_steps=None, record=None, on_game_end=None):
     """Play `episodes` full games side by side; return (scores in game order, frames played).
 
-    Game k is played by env slot k % parallel; each slot is seeded once, with seed + slot.
-    max_steps caps the agent steps of one game (its score so far counts). record: a path
-    for a video of game 0. on_game_end(game, score) is called as each game ends.
+    Up to MAX_PARALLEL games run at once, one environment each, seeded once with seed + slot;
+    when a game ends, its environment starts the next game (if any is left). max_steps caps
+    the agent steps of one game (its score so far counts). record: a path for a video of
+    game 0. on_game_end(game, score) is called as each game ends.
     """
     rng = np.random.default_rng(seed)
-    envs = [bot_common.make_env(env_id) for _ in range(min(episodes, MAX_PARALLEL))]
+    envs = [bot_common.make_env(env_id, disable_env_checker=True) for _ in range(min(episodes, MAX_PARALLEL))]
     n_actions = envs[0].action_space.n
     if network.n_actions != n_actions:
         raise atari_model.ModelError(
@@ -91,7 +92,7 @@ def write_video(path, rgb_frames):
         animation = cv2.Animation()
         animation.frames = bgr
         animation.durations = [1000 // VIDEO_FPS] * len(bgr)
-        atari_model.atomic_write(path, lambda tmp: cv2.imwriteanimation(tmp, animation))
+        bot_common.atomic_write(path, lambda tmp: cv2.imwriteanimation(tmp, animation))
         return
     fourcc = {".mp4": "mp4v", ".avi": "MJPG"}[extension]
     height, width = bgr[0].shape[:2]
@@ -102,7 +103,7 @@ def write_video(path, rgb_frames):
             writer.write(frame)
         writer.release()
 
-    atari_model.atomic_write(path, write)
+    bot_common.atomic_write(path, write)
 
 
 def parse_args(argv):
@@ -117,6 +118,9 @@ def parse_args(argv):
                         help="write a video of the first game (.mp4, .avi or .gif)")
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                         help="where the network runs (default auto: cuda when present)")
+    parser.add_argument("--threads", type=bot_common.positive_int, default=os.cpu_count() or 1,
+                        help="CPU threads for the network (default: the number of cores, %(default)s); "
+                             "use 1 while another program keeps the cores busy")
     parser.add_argument("--save-score", action="store_true",
                         help="write the measured mean and standard deviation into the model's JSON card")
     args = parser.parse_args(argv)
@@ -128,6 +132,7 @@ def parse_args(argv):
 def main(argv=None):
     args = parse_args(argv)
     bot_common.seed_everything(args.seed)
+    torch.set_num_threads(args.threads)
     try:
         device = atari_model.pick_device(args.device)
         network = atari_model.load_model(args.model, device)

@@ -52,6 +52,7 @@ EPSILON_STEPS = 250_000  # ... decayed linearly over this many environment steps
 MAX_GRAD_NORM = 10.0  # gradient clipping
 EVAL_EVERY = 250_000  # environment steps between evaluations on the play environment
 EVAL_GAMES = 8  # full games per evaluation
+EVAL_MAX_STEPS = None  # agent steps after which an evaluation game is cut short (None: play it out)
 LOG_EVERY = 10_000  # environment steps between rows of train_log.csv
 CHECKPOINT_MINUTES = 5.0  # minutes between checkpoints
 OUT_DIR = "models"
@@ -61,7 +62,7 @@ MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NA
 RUN_OPTIONS = ("env", "seed", "num_envs", "buffer_size", "batch_size", "train_every", "learning_starts",
                "learning_rate", "adam_eps", "gamma", "n_step", "n_quantiles", "target_update",
                "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
-               "eval_games", "log_every", "model_name")
+               "eval_games", "eval_max_steps", "log_every", "model_name")
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
                 "loss", "steps_per_s"]
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
@@ -165,8 +166,27 @@ def epsilon_at(step, args):
 
 
 def make_vector_env(env_id, n):
-    return gym.vector.SyncVectorEnv([lambda: bot_common.make_env(env_id) for _ in range(n)],
+    # the env checker's per-step checks are needless for ale-py's own, well-tested envs
+    return gym.vector.SyncVectorEnv([lambda: bot_common.make_env(env_id, disable_env_checker=True)
+                                     for _ in range(n)],
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def use_bf16(precision, device):
+    """bf16 compute (weights stay float32) where the hardware has it: AMX or AVX512-BF16 CPUs, GPUs.
+
+    On this project's 2-core Xeon it makes a gradient update about 1.5 times faster; elsewhere
+    on a CPU it would be slower than float32, so 'auto' keeps float32 there.
+    """
+    if precision == "fp32":
+        return False
+    if device.type == "cuda":
+        supported = torch.cuda.is_bf16_supported()
+    else:
+        supported = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    if precision == "bf16" and not supported:
+        raise bot_common.UserError("--precision bf16: this machine has no fast bf16 arithmetic; use auto or fp32")
+    return supported
 
 
 def hardware():
@@ -201,7 +221,7 @@ class Run:
                     writer.writeheader()
                     writer.writerows(rows)
 
-            atari_model.atomic_write(path, write)
+            bot_common.atomic_write(path, write)
 
     def append(self, path, fields, row):
         with open(path, "a", newline="") as f:
@@ -245,12 +265,12 @@ def plot_curve(train_log, eval_log, png):
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left")
     fig.tight_layout()
-    atari_model.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    bot_common.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     plt.close(fig)
 
 
 def save_checkpoint(run, state):
-    atari_model.atomic_write(run.checkpoint, lambda tmp: torch.save(state, tmp))
+    bot_common.atomic_write(run.checkpoint, lambda tmp: torch.save(state, tmp))
 
 
 def load_checkpoint(path):
@@ -278,13 +298,15 @@ def train(args):
     """
     run = Run(args.out, args.model_name)
     device = atari_model.pick_device(args.device)
+    args.bf16 = use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
 
     # (1) build, or restore
     state = load_checkpoint(run.checkpoint) if args.resume else None
     if state is not None:
-        for key in RUN_OPTIONS:
-            setattr(args, key, state["options"][key])
+        for key in RUN_OPTIONS:  # options added since the checkpoint was written keep their value
+            if key in state["options"]:
+                setattr(args, key, state["options"][key])
     elif os.path.exists(run.checkpoint):
         raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
     rng = bot_common.seed_everything(args.seed)
@@ -292,13 +314,16 @@ def train(args):
     n_actions = int(envs.single_action_space.n)
     online = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
     target = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
-    optimizer = torch.optim.Adam(online.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    # the fused kernel makes one pass over the weights: 10 times faster than the default on a CPU
+    optimizer = torch.optim.Adam(online.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
     progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0,
                 "best_eval": -1.0, "evals": 0}
     if state is not None:
         online.load_state_dict(state["online"])
         target.load_state_dict(state["target"])
         optimizer.load_state_dict(state["optimizer"])
+        for group in optimizer.param_groups:  # a checkpoint's own choice of kernel is not kept
+            group.update(fused=True, foreach=None)
         progress.update(state["progress"])
         rng.bit_generator.state = state["rng_numpy"]
         random.setstate(state["rng_python"])
@@ -341,6 +366,7 @@ def train(args):
         return {"env": args.env, "trained_steps": progress["step"], "trained_frames": progress["frames"],
                 "training_hours": round(progress["hours"], 3), "hardware": hardware(),
                 "algorithm": "QR-DQN, n-step returns, replay buffer, target network",
+                "training_precision": "bf16 autocast" if args.bf16 else "fp32",
                 "training_options": {k: getattr(args, k) for k in RUN_OPTIONS},
                 "training_eval": {"games": args.eval_games, "mean": progress["best_eval"]}}
 
@@ -355,7 +381,7 @@ def train(args):
             epsilon = epsilon_at(progress["step"], args)
             actions = rng.integers(n_actions, size=args.num_envs)
             if epsilon < 1.0:
-                with torch.no_grad():
+                with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
                     greedy = online.q_values(torch.from_numpy(stack.frames).to(device)).argmax(1).cpu().numpy()
                 actions = np.where(rng.random(args.num_envs) < epsilon, actions, greedy)
             obs, rewards, terminated, truncated, info = envs.step(actions)
@@ -428,12 +454,13 @@ def learn(online, target, optimizer, replay, args, device):
     """One gradient step on the quantile Huber loss of a replayed n-step batch."""
     states, actions, returns, discounts, next_states = replay.sample(args.batch_size)
     to = lambda a: torch.from_numpy(a).to(device)
-    with torch.no_grad():
-        next_quantiles = target(to(next_states))
-        best = next_quantiles.mean(dim=2).argmax(dim=1)
-        rows = torch.arange(len(best), device=device)
-        target_quantiles = to(returns)[:, None] + to(discounts)[:, None] * next_quantiles[rows, best]
-    predicted = online(to(states))[rows, to(actions)]
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+        with torch.no_grad():
+            next_quantiles = target(to(next_states)).float()
+            best = next_quantiles.mean(dim=2).argmax(dim=1)
+            rows = torch.arange(len(best), device=device)
+            target_quantiles = to(returns)[:, None] + to(discounts)[:, None] * next_quantiles[rows, best]
+        predicted = online(to(states)).float()[rows, to(actions)]
     loss = quantile_huber_loss(predicted, target_quantiles)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -446,7 +473,7 @@ def evaluate(online, args, progress, run, card, clock, device):
     """Play EVAL_GAMES full games on the play environment; keep the model if it is the best yet."""
     online.eval()
     scores, _ = bot_6_dqn.play(online, args.eval_games, seed=10_000 + progress["evals"], env_id=args.env,
-                               device=device)
+                               device=device, max_steps=args.eval_max_steps)
     online.train()
     progress["evals"] += 1
     mean = float(np.mean(scores))
@@ -479,9 +506,11 @@ def parse_args(argv):
     add("--steps", type=pos, default=STEPS, help="environment steps in all (the run's total, also on --resume)")
     add("--out", default=OUT_DIR, help="folder for the checkpoint, logs, curve and best model")
     add("--resume", action="store_true", help="continue the run whose checkpoint is in --out")
-    add("--threads", type=pos, default=2, help="CPU threads for torch")
+    add("--threads", type=pos, default=os.cpu_count() or 1, help="CPU threads for torch")
     add("--seed", type=bot_common.seed_int, default=0, help="seed for every random number generator")
     add("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where the network runs")
+    add("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+        help="arithmetic of the network during training (auto: bf16 where the hardware is fast at it)")
     add("--env", default=bot_6_dqn.ENV_ID, help="Atari environment id to train and evaluate on")
     add("--model-name", default=MODEL_NAME, help="file name (without .safetensors) of the best model")
     add("--num-envs", type=pos, default=NUM_ENVS, help="games played side by side")
@@ -501,6 +530,7 @@ def parse_args(argv):
     add("--max-grad-norm", type=posf, default=MAX_GRAD_NORM, help="gradient clipping norm")
     add("--eval-every", type=pos, default=EVAL_EVERY, help="steps between evaluations")
     add("--eval-games", type=pos, default=EVAL_GAMES, help="games per evaluation")
+    add("--eval-max-steps", type=pos, default=EVAL_MAX_STEPS, help="cut evaluation games short after this many steps")
     add("--log-every", type=pos, default=LOG_EVERY, help="steps between rows of train_log.csv")
     add("--checkpoint-minutes", type=posf, default=CHECKPOINT_MINUTES, help="minutes between checkpoints")
     return parser.parse_args(argv)

@@ -1,8 +1,10 @@
 """What every bot shares: seeding, the tutorial's report lines, common options, exact FrozenLake evaluation."""
 
 import argparse
+import os
 import random
 import sys
+import tempfile
 
 import numpy as np
 
@@ -35,6 +37,26 @@ def seed_env(env, seed):
     return env.reset(seed=seed)
 
 
+# --- files ----------------------------------------------------------------------------------
+
+def atomic_write(path, write):
+    """Call write(tmp_path), then rename over `path`: readers never see a half-written file."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make shared model files unreadable
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
 # --- the tutorial's reports ----------------------------------------------------------------
 
 def report_line(rewards, episode):
@@ -53,6 +75,16 @@ def report_line(rewards, episode):
 
 def print_report(rewards, episode):
     print(report_line(rewards, episode), flush=True)
+
+
+def end_episode(rewards, episode_reward, episode, report_every, on_episode, q_table):
+    """What a FrozenLake learner does after each episode: record it, report every
+    `report_every` episodes (0: never), and call on_episode(episode, q_table) if given."""
+    rewards.append(episode_reward)
+    if report_every and episode % report_every == 0:
+        print_report(rewards, episode)
+    if on_episode:
+        on_episode(episode, q_table)
 
 
 def print_game_rewards(rewards):
@@ -109,8 +141,9 @@ def print_greedy_success(env, q_table):
     print("Greedy policy success: %.3f (optimal: %.3f)" % (greedy_success(env, q_table), optimal_success(env)))
 
 
-def frozen_lake_parser(description, episodes):
-    """The FrozenLake bots' options: --episodes, --seed, --map, --no-slippery."""
+def frozen_lake_parser(description, episodes, discount_factor, learning_rate, learning_rate_type=None):
+    """The FrozenLake bots' options: --episodes, --seed, --map, --no-slippery, --report-every,
+    --discount-factor and --learning-rate (each bot adds its own others)."""
     parser = make_parser(description, episodes)
     parser.add_argument("--map", choices=sorted(FROZEN_LAKE_IDS), default="4x4",
                         help="lake size; 8x8 episodes last up to 200 steps, 4x4 up to 100 (default 4x4)")
@@ -118,59 +151,47 @@ def frozen_lake_parser(description, episodes):
                         help="make moves deterministic (the ice is slippery by default)")
     parser.add_argument("--report-every", type=positive_int, default=500,
                         help="episodes between report lines (default 500)")
+    parser.add_argument("--discount-factor", type=probability, default=discount_factor,
+                        help="discount factor (default %(default)s)")
+    parser.add_argument("--learning-rate", type=learning_rate_type or probability, default=learning_rate,
+                        help="learning rate (default %(default)s)")
     return parser
+
+
+def run_frozen_lake_bot(args, train, **hyperparameters):
+    """Seed, train on the lake that args choose, print the final report and the exact greedy success."""
+    rng = seed_everything(args.seed)
+    env = make_frozen_lake(args.map, args.slippery)
+    seed_env(env, args.seed)
+    rewards, q_table = train(env, args.episodes, args.discount_factor, args.learning_rate, rng=rng,
+                             report_every=args.report_every, **hyperparameters)
+    print_report(rewards, -1)
+    print_greedy_success(env, q_table)
+    return rewards, q_table
 
 
 # --- command-line options --------------------------------------------------------------------
 
-def positive_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+def _number(convert, kind, accept, requirement):
+    """An argparse type: text -> convert(text), which must satisfy accept(value)."""
+
+    def parse(text):
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"{requirement}, got {text}")
+        return value
+
+    return parse
 
 
-def non_negative_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
-
-
-def seed_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 0 <= value < 2**31:
-        raise argparse.ArgumentTypeError(f"must be between 0 and 2**31-1, got {value}")
-    return value
-
-
-def positive_float(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
-def probability(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text}")
-    return value
+positive_int = _number(int, "a whole number", lambda v: v >= 1, "must be at least 1")
+non_negative_int = _number(int, "a whole number", lambda v: v >= 0, "must be 0 or more")
+seed_int = _number(int, "a whole number", lambda v: 0 <= v < 2**31, "must be between 0 and 2**31-1")
+positive_float = _number(float, "a number", lambda v: 0 < v < float("inf"), "must be a positive number")
+probability = _number(float, "a number", lambda v: 0.0 <= v <= 1.0, "must be between 0 and 1")
 
 
 def make_parser(description, episodes):

@@ -57,16 +57,13 @@ def test_stacks_and_returns_match_the_stream(capacity, steps):
     n_step, gamma = 3, 0.9
     replay, history = collect(capacity, steps, n_step=n_step, gamma=gamma)
     oldest_step = steps - replay.size
+    # frames are random, so a stack's bytes identify the (step, game) it was recorded at
+    where = {history[t][0][e].tobytes(): (t, e) for t in range(oldest_step, steps) for e in range(2)}
     seen = 0
     for _ in range(20):
         states, actions, returns, discounts, next_states = replay.sample(64)
         for b in range(64):
-            # find the step whose recorded stack is this state (frames are random: unique)
-            matches = [t for t in range(oldest_step, steps) for e in range(2)
-                       if np.array_equal(history[t][0][e], states[b])]
-            assert len(matches) == 1
-            t = matches[0]
-            e = [e for e in range(2) if np.array_equal(history[t][0][e], states[b])][0]
+            t, e = where[states[b].tobytes()]
             assert actions[b] == history[t][1][e]
             result = expected(history, t, e, n_step, gamma)
             assert result is not None, "a transition crossing a truncation was sampled"

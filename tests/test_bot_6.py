@@ -1,0 +1,183 @@
+"""bot_6 and bot_6_train: preprocessing, play with the shipped model, bad model files, training."""
+
+import csv
+import os
+import pickle
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+import atari_model
+from conftest import ROOT
+
+SHIPPED = os.path.join(ROOT, "models", "SpaceInvaders-v0.safetensors")
+REWARD = re.compile(r"^Reward: (\d+)$")
+SPEED = re.compile(r"^Played (\d+) frames in \d+\.\d s: \d+ frames/s$")
+
+
+def play_lines(result, games):
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    scores = [int(REWARD.match(line).group(1)) for line in lines[:games]]
+    assert lines[games] == "Average reward: %.2f" % (sum(scores) / games)
+    assert SPEED.match(lines[games + 1])
+    assert len(lines) == games + 2
+    return scores, lines
+
+
+def test_preprocessing_shapes_and_dtypes():
+    frame = np.random.default_rng(0).integers(0, 256, (210, 160, 3), dtype=np.uint8)
+    small = atari_model.preprocess(frame)
+    assert small.shape == (84, 84) and small.dtype == np.uint8
+    stack = atari_model.FrameStack(2)
+    stack.reset(0, small)
+    stack.reset(1, np.zeros((84, 84), np.uint8))
+    assert (stack.frames[0] == small).all()
+    new = np.stack([np.full((84, 84), 7, np.uint8), np.full((84, 84), 9, np.uint8)])
+    stack.push(new, np.array([True, False]))
+    assert (stack.frames[0, :3] == small).all() and (stack.frames[0, 3] == 7).all()
+    assert (stack.frames[1] == 0).all()
+    network = atari_model.QNetwork(6, 5)
+    out = network(torch.from_numpy(stack.frames))
+    assert out.shape == (2, 6, 5) and network.q_values(torch.from_numpy(stack.frames)).shape == (2, 6)
+
+
+def test_shipped_model_plays_a_capped_game(run):
+    result = run("bot_6_dqn.py", "--episodes", 2, "--max-steps", 300)
+    play_lines(result, 2)
+
+
+def test_shipped_model_card_is_true():
+    card = atari_model.read_card(SHIPPED)
+    assert card["env"] == "SpaceInvaders-v0"
+    assert card["network"] == atari_model.load_model(SHIPPED).config()
+    assert card["preprocessing"] == atari_model.PREPROCESSING
+    assert card["trained_frames"] > 0 and card["training_hours"] > 0
+
+
+def test_same_seed_same_play(run):
+    first = run("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
+    again = run("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
+    assert first == again
+
+
+def test_record_video(run, tmp_path):
+    import cv2
+
+    video = tmp_path / "game.mp4"
+    result = run("bot_6_dqn.py", "--episodes", 1, "--max-steps", 60, "--record", video)
+    play_lines(result, 1)
+    capture = cv2.VideoCapture(str(video))
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 61  # the first frame and one per step
+    assert (capture.get(cv2.CAP_PROP_FRAME_WIDTH), capture.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (160, 210)
+
+
+class Exploit:
+    """Unpickling this would create the file `path`: proof that a loader executed the file."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def bad_models(tmp_path):
+    good = open(SHIPPED, "rb").read()
+    (tmp_path / "truncated.safetensors").write_bytes(good[: len(good) // 2])
+    (tmp_path / "random.safetensors").write_bytes(np.random.default_rng(0).bytes(5000))
+    marker = tmp_path / "executed"
+    with open(tmp_path / "pickled.safetensors", "wb") as f:
+        pickle.dump({"weights": Exploit(str(marker))}, f)
+    save_file({"w": torch.zeros(3)}, str(tmp_path / "foreign.safetensors"))
+    network = atari_model.QNetwork(6, 3)
+    tensors = {k: v.contiguous() for k, v in network.state_dict().items()}
+    tensors["head.weight"] = torch.zeros(7, 512)
+    save_file(tensors, str(tmp_path / "shapes.safetensors"),
+              metadata={"format": atari_model.FORMAT, "network": '{"n_actions": 6, "n_quantiles": 3}'})
+    return marker
+
+
+@pytest.mark.parametrize("name,message", [
+    ("missing", "not found"), ("truncated", "not a readable safetensors model"),
+    ("random", "not a readable safetensors model"), ("pickled", "not a readable safetensors model"),
+    ("foreign", "not a spaceinvaders-qrdqn-v1 model"), ("shapes", "do not match the network")])
+def test_bad_model_files(run, tmp_path, name, message):
+    marker = bad_models(tmp_path)
+    path = tmp_path / f"{name}.safetensors"
+    result = run("bot_6_dqn.py", "--episodes", 1, "--model", path)
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and str(path) in last and message in last
+    assert "bot_6_train.py" in last  # says what to do
+    assert not marker.exists()
+
+
+def test_bad_options(run):
+    for args in (["--episodes", "0"], ["--record", "x.png"], ["--env", "Nope-v0"], ["--seed", "-1"]):
+        result = run("bot_6_dqn.py", *args)
+        assert result.returncode != 0 and "Traceback" not in result.stderr
+        assert "error" in result.stderr.strip().splitlines()[-1]
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+TINY = ["--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800, "--num-envs", 4,
+        "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 300, "--log-every", 400, "--epsilon-steps", 2000]
+
+
+def test_train_interrupt_resume_and_play(run, tmp_path):
+    out = tmp_path / "run"
+    command = [sys.executable, os.path.join(ROOT, "bot_6_train.py"), "--out", str(out), *map(str, TINY)]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and process.poll() is None:  # wait until learning has begun
+        log = out / "train_log.csv"
+        if log.exists() and any(r["loss"] for r in read_rows(log)):
+            break
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert "interrupted at step" in stderr.strip().splitlines()[-1] and "--resume" in stderr
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    stopped = state["progress"]["step"]
+    assert 800 <= stopped < 3200 and state["progress"]["updates"] > 0
+
+    again = run("bot_6_train.py", "--out", out, *TINY)  # a second start without --resume is refused
+    assert again.returncode == 1 and "--resume" in again.stderr.strip().splitlines()[-1]
+
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200)
+    assert resumed.returncode == 0, resumed.stderr
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["progress"]["step"] == 3200 and state["progress"]["starts"] == 2
+    steps = [int(r["step"]) for r in read_rows(out / "train_log.csv")]
+    assert steps == list(range(400, 3201, 400))  # one continuous log across the resume
+    assert (out / "learning_curve.png").stat().st_size > 0
+
+    model = out / "SpaceInvaders-v0.safetensors"
+    card = atari_model.read_card(str(model))
+    assert card["env"] == "SpaceInvaders-v0" and card["trained_steps"] > 0
+    played = run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100)
+    play_lines(played, 1)
+
+
+def test_resume_without_checkpoint(run, tmp_path):
+    result = run("bot_6_train.py", "--out", tmp_path, "--resume")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert "no checkpoint" in result.stderr.strip().splitlines()[-1]
+    (tmp_path / "checkpoint.pt").write_bytes(b"\x80\x04garbage")
+    result = run("bot_6_train.py", "--out", tmp_path, "--resume")
+    assert result.returncode == 1 and "not a readable checkpoint" in result.stderr.strip().splitlines()[-1]
