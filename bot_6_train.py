@@ -63,6 +63,9 @@ RUN_OPTIONS = ("env", "seed", "num_envs", "buffer_size", "batch_size", "train_ev
                "learning_rate", "adam_eps", "gamma", "n_step", "n_quantiles", "target_update",
                "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
                "eval_games", "eval_max_steps", "log_every", "model_name")
+# Options that only decide what is logged and measured: on --resume, a value given on the
+# command line replaces the checkpoint's (learning goes on exactly as before).
+ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
                 "loss", "steps_per_s"]
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
@@ -190,7 +193,12 @@ def use_bf16(precision, device):
 
 
 def hardware():
-    cpu = platform.processor() or platform.machine()
+    cpu = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
     if torch.cuda.is_available():
         return f"{torch.cuda.get_device_name(0)} + {os.cpu_count()} CPU cores"
     return f"{os.cpu_count()} CPU cores ({cpu}), no GPU"
@@ -232,7 +240,7 @@ class Run:
 
 
 def plot_curve(train_log, eval_log, png):
-    """Game score against emulator frames (bottom axis) and training hours (top axis)."""
+    """Game score against emulator frames (left) and evaluation score against training hours (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -242,28 +250,26 @@ def plot_curve(train_log, eval_log, png):
         with open(path, newline="") as f:
             return [r for r in csv.DictReader(f) if r["score_mean"] != ""]
 
+    def column(rows, key, scale=1.0):
+        return np.array([float(r[key]) / scale for r in rows])
+
     train, evals = read(train_log), read(eval_log)
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, (by_frames, by_hours) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     if train:
-        ax.plot([float(r["frames"]) / 1e6 for r in train], [float(r["score_mean"]) for r in train],
-                color="tab:blue", alpha=0.5, linewidth=1, label="training games (epsilon-greedy)")
-    if evals:
-        x = np.array([float(r["frames"]) / 1e6 for r in evals])
-        mean = np.array([float(r["score_mean"]) for r in evals])
-        std = np.array([float(r["score_std"]) for r in evals])
-        ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({evals[-1]['games']} games, mean)")
-        ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
-    rows = train or evals
-    if rows and float(rows[-1]["frames"]) > 0:
-        frames_per_hour = float(rows[-1]["frames"]) / 1e6 / max(float(rows[-1]["hours"]), 1e-9)
-        top = ax.secondary_xaxis("top", functions=(lambda f: f / frames_per_hour,
-                                                   lambda h: h * frames_per_hour))
-        top.set_xlabel("training hours")
-    ax.set_xlabel("emulator frames (millions)")
-    ax.set_ylabel("game score (all lives)")
-    ax.set_title("SpaceInvaders-v0, QR-DQN")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left")
+        by_frames.plot(column(train, "frames", 1e6), column(train, "score_mean"), color="tab:blue", alpha=0.5,
+                       linewidth=1, label="training games (epsilon-greedy)")
+    for ax, x_key, scale in ((by_frames, "frames", 1e6), (by_hours, "hours", 1.0)):
+        if evals:
+            x, mean, std = column(evals, x_key, scale), column(evals, "score_mean"), column(evals, "score_std")
+            ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({evals[-1]['games']} games: mean, ± 1 std)")
+            ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
+        ax.axhline(148, color="grey", linestyle=":", linewidth=1, label="random agent (148)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=8)
+    by_frames.set_xlabel("emulator frames (millions)")
+    by_frames.set_ylabel("game score (all lives)")
+    by_hours.set_xlabel("training hours")
+    fig.suptitle("SpaceInvaders-v0, QR-DQN")
     fig.tight_layout()
     bot_common.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     plt.close(fig)
@@ -305,7 +311,7 @@ def train(args):
     state = load_checkpoint(run.checkpoint) if args.resume else None
     if state is not None:
         for key in RUN_OPTIONS:  # options added since the checkpoint was written keep their value
-            if key in state["options"]:
+            if key in state["options"] and not (key in ADJUSTABLE_OPTIONS and key in args.explicit):
                 setattr(args, key, state["options"][key])
     elif os.path.exists(run.checkpoint):
         raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
@@ -362,13 +368,7 @@ def train(args):
             "optimizer": optimizer.state_dict(), "rng_numpy": rng.bit_generator.state,
             "rng_python": random.getstate(), "rng_torch": torch.get_rng_state()})
 
-    def card():
-        return {"env": args.env, "trained_steps": progress["step"], "trained_frames": progress["frames"],
-                "training_hours": round(progress["hours"], 3), "hardware": hardware(),
-                "algorithm": "QR-DQN, n-step returns, replay buffer, target network",
-                "training_precision": "bf16 autocast" if args.bf16 else "fp32",
-                "training_options": {k: getattr(args, k) for k in RUN_OPTIONS},
-                "training_eval": {"games": args.eval_games, "mean": progress["best_eval"]}}
+    card = lambda: model_card(args, progress)
 
     clock = [time.time()]
     log_clock, log_step = time.time(), progress["step"]
@@ -450,6 +450,32 @@ def train(args):
     return run.model
 
 
+def model_card(args, progress):
+    """What the JSON card beside a model says of its training."""
+    return {"env": args.env, "trained_steps": progress["step"], "trained_frames": progress["frames"],
+            "training_hours": round(progress["hours"], 3), "hardware": hardware(),
+            "algorithm": "QR-DQN, n-step returns, replay buffer, target network",
+            "training_precision": "bf16 autocast" if args.bf16 else "fp32",
+            "training_options": {k: getattr(args, k) for k in RUN_OPTIONS},
+            "training_eval": {"games": args.eval_games, "best_mean": progress["best_eval"]}}
+
+
+def export_last(args):
+    """Write the checkpoint's online network as DIR/last.safetensors (with its card); return the path."""
+    run = Run(args.out, args.model_name)
+    state = load_checkpoint(run.checkpoint)
+    for key in RUN_OPTIONS:
+        if key in state["options"]:
+            setattr(args, key, state["options"][key])
+    args.bf16 = use_bf16(args.precision, atari_model.pick_device(args.device))
+    network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // args.n_quantiles,
+                                   args.n_quantiles)
+    network.load_state_dict(state["online"])
+    path = os.path.join(args.out, "last.safetensors")
+    atari_model.save_model(network, path, model_card(args, state["progress"]))
+    return path
+
+
 def learn(online, target, optimizer, replay, args, device):
     """One gradient step on the quantile Huber loss of a replayed n-step batch."""
     states, actions, returns, discounts, next_states = replay.sample(args.batch_size)
@@ -506,6 +532,8 @@ def parse_args(argv):
     add("--steps", type=pos, default=STEPS, help="environment steps in all (the run's total, also on --resume)")
     add("--out", default=OUT_DIR, help="folder for the checkpoint, logs, curve and best model")
     add("--resume", action="store_true", help="continue the run whose checkpoint is in --out")
+    add("--export", action="store_true",
+        help="write the checkpoint's current network as OUT/last.safetensors (with its card) and exit")
     add("--threads", type=pos, default=os.cpu_count() or 1, help="CPU threads for torch")
     add("--seed", type=bot_common.seed_int, default=0, help="seed for every random number generator")
     add("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where the network runs")
@@ -533,13 +561,20 @@ def parse_args(argv):
     add("--eval-max-steps", type=pos, default=EVAL_MAX_STEPS, help="cut evaluation games short after this many steps")
     add("--log-every", type=pos, default=LOG_EVERY, help="steps between rows of train_log.csv")
     add("--checkpoint-minutes", type=posf, default=CHECKPOINT_MINUTES, help="minutes between checkpoints")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    given = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    args.explicit = {action.dest for action in parser._actions
+                     if any(a == o or a.startswith(o + "=") for o in action.option_strings for a in given)}
+    return args
 
 
 def main(argv=None):
     args = parse_args(argv)
     try:
         bot_common.check_env_id(args.env)
+        if args.export:
+            print(f"wrote {export_last(args)}")
+            return
         model = train(args)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
@@ -548,7 +583,7 @@ def main(argv=None):
         bot_common.fail(f"interrupted at step {step}: checkpoint saved in {args.out}; "
                         f"continue with: python bot_6_train.py --out {args.out} --resume", code=130)
     print(f"best model: {model}")
-    print(json.dumps(atari_model.read_card(model).get("training_eval", {})))
+    print("best evaluation:", json.dumps(atari_model.read_card(model).get("training_eval", {})))
 
 
 if __name__ == "__main__":

@@ -133,7 +133,7 @@ def read_rows(path):
         return list(csv.DictReader(f))
 
 
-TINY = ["--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800, "--num-envs", 4,
+TINY = ["--threads", 1, "--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800, "--num-envs", 4,
         "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 300, "--log-every", 400, "--epsilon-steps", 2000]
 
 
@@ -173,6 +173,12 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     played = run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100)
     play_lines(played, 1)
 
+    exported = run("bot_6_train.py", "--out", out, "--export")  # the last network, not the best
+    assert exported.returncode == 0, exported.stderr
+    last = out / "last.safetensors"
+    assert atari_model.read_card(str(last))["trained_steps"] == 3200
+    play_lines(run("bot_6_dqn.py", "--model", last, "--episodes", 1, "--max-steps", 50), 1)
+
 
 def test_resume_without_checkpoint(run, tmp_path):
     result = run("bot_6_train.py", "--out", tmp_path, "--resume")
@@ -181,3 +187,25 @@ def test_resume_without_checkpoint(run, tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"\x80\x04garbage")
     result = run("bot_6_train.py", "--out", tmp_path, "--resume")
     assert result.returncode == 1 and "not a readable checkpoint" in result.stderr.strip().splitlines()[-1]
+
+
+def test_save_score_writes_the_card(run, tmp_path):
+    import shutil
+
+    model = tmp_path / "m.safetensors"
+    shutil.copy(SHIPPED, model)
+    shutil.copy(atari_model.card_path(SHIPPED), atari_model.card_path(str(model)))
+    result = run("bot_6_dqn.py", "--model", model, "--episodes", 2, "--max-steps", 50, "--save-score")
+    scores, _ = play_lines(result, 2)
+    score = atari_model.read_card(str(model))["score"]
+    assert score["games"] == 2 and score["mean"] == pytest.approx(np.mean(scores))
+    assert score["env"] == "SpaceInvaders-v0" and score["epsilon"] == 0.01
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
+def test_cuda_without_gpu(run):
+    for script in ("bot_6_dqn.py", "bot_6_train.py"):
+        result = run(script, "--device", "cuda", *(["--out", "/nonexistent/x"] if "train" in script else []))
+        assert result.returncode == 1 and "Traceback" not in result.stderr
+        assert result.stderr.strip().splitlines()[-1] == \
+            "error: --device cuda was asked for, but torch sees no CUDA GPU"
