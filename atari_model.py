@@ -65,6 +65,11 @@ class FrameStack:
             self.frames[rows, :-1] = self.frames[rows, 1:]
             self.frames[rows, -1] = frames[rows]
 
+    def append(self, i, frame):
+        """Append one frame to game i's stack."""
+        self.frames[i, :-1] = self.frames[i, 1:]
+        self.frames[i, -1] = frame
+
     @property
     def newest(self):
         return self.frames[:, -1]

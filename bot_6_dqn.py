@@ -71,8 +71,7 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
                 obs, _ = env.reset()
                 stack.reset(slot, atari_model.preprocess(obs))
             else:
-                stack.frames[slot, :-1] = stack.frames[slot, 1:]
-                stack.frames[slot, -1] = atari_model.preprocess(obs)
+                stack.append(slot, atari_model.preprocess(obs))
             still_active.append(slot)
         active = still_active
     for env in envs:
@@ -144,7 +143,7 @@ def main(argv=None):
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     seconds = time.perf_counter() - start
-    print("Average reward: %.2f" % (sum(scores) / len(scores)))
+    bot_common.print_game_rewards(scores)
     print("Played %d frames in %.1f s: %.0f frames/s" % (frames, seconds, frames / seconds))
     if args.save_score:
         card = atari_model.read_card(args.model)

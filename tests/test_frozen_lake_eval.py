@@ -40,8 +40,8 @@ def monte_carlo(env, policy, games, seed):
 @pytest.mark.parametrize("map_name", ["4x4", "8x8"])
 def test_fixed_policy_matches_monte_carlo(map_name):
     env = bot_common.make_frozen_lake(map_name)
-    policy = np.random.default_rng(1).integers(0, 4, env.observation_space.n)
-    policy[:] = np.where(np.arange(len(policy)) % 2 == 0, 1, 2)  # down, right alternating: wins sometimes
+    states = np.arange(env.observation_space.n)
+    policy = np.where(states % 2 == 0, 1, 2)  # down, right alternating: wins sometimes
     exact = bot_common.greedy_success(env, np.eye(4)[policy])
     games = 20_000
     estimate = monte_carlo(env, policy, games, seed=0)
