@@ -51,7 +51,7 @@ EPSILON_START, EPSILON_END = 1.0, 0.01  # exploration: probability of a random a
 EPSILON_STEPS = 250_000  # ... decayed linearly over this many environment steps
 MAX_GRAD_NORM = 10.0  # gradient clipping
 EVAL_EVERY = 250_000  # environment steps between evaluations on the play environment
-EVAL_GAMES = 8  # full games per evaluation
+EVAL_GAMES = 16  # full games per evaluation: scores vary by about 150 from game to game, so fewer is noise
 EVAL_MAX_STEPS = None  # agent steps after which an evaluation game is cut short (None: play it out)
 LOG_EVERY = 10_000  # environment steps between rows of train_log.csv
 CHECKPOINT_MINUTES = 5.0  # minutes between checkpoints
@@ -205,7 +205,7 @@ def hardware():
 
 
 class Run:
-    """The files of one training run in --out: checkpoint, logs, curve, best model."""
+    """The files of one training run in --out: checkpoint, logs, curve, best model, evaluated networks."""
 
     def __init__(self, out, model_name):
         self.out = out
@@ -214,6 +214,11 @@ class Run:
         self.eval_log = os.path.join(out, "eval_log.csv")
         self.curve = os.path.join(out, "learning_curve.png")
         self.model = os.path.join(out, model_name + ".safetensors")
+
+    def evaluated(self, step):
+        """Where the network evaluated at `step` is kept."""
+        os.makedirs(os.path.join(self.out, "evaluated"), exist_ok=True)
+        return os.path.join(self.out, "evaluated", f"step-{step:09d}.safetensors")
 
     def start_logs(self, step):
         """Keep log rows up to `step` (the checkpoint's): the curve stays continuous over resumes."""
@@ -292,12 +297,161 @@ def load_checkpoint(path):
     return state
 
 
+class Learner:
+    """The online network, its target copy and their optimizer: acting and learning."""
+
+    def __init__(self, n_actions, args, device):
+        self.args, self.device = args, device
+        self.online = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
+        self.target = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.eval()
+        # the fused kernel makes one pass over the weights: 10 times faster than the default on a CPU
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=args.learning_rate, eps=args.adam_eps,
+                                          fused=True)
+        self.updates = 0
+
+    def state_dict(self):
+        return {"online": self.online.state_dict(), "target": self.target.state_dict(),
+                "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state, updates):
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # a checkpoint's own choice of kernel is not kept
+            group.update(fused=True, foreach=None)
+        self.updates = updates
+
+    def act(self, stacks, epsilon, rng):
+        """Epsilon-greedy actions for a batch of frame stacks."""
+        actions = rng.integers(self.online.n_actions, size=len(stacks))
+        if epsilon < 1.0:
+            with torch.no_grad(), self.autocast():
+                greedy = self.online.q_values(torch.from_numpy(stacks).to(self.device)).argmax(1).cpu().numpy()
+            actions = np.where(rng.random(len(stacks)) < epsilon, actions, greedy)
+        return actions
+
+    def learn(self, replay):
+        """One gradient step on the quantile Huber loss of a replayed n-step batch; return the loss.
+
+        The target distribution of (s, a) is G + g^n Z_target(s', a*), a* = argmax_a' mean Z_target(s', a'),
+        with G the n-step return and g^n zero where the n steps reach a terminal step.
+        """
+        states, actions, returns, discounts, next_states = replay.sample(self.args.batch_size)
+        to = lambda a: torch.from_numpy(a).to(self.device)
+        with self.autocast():
+            with torch.no_grad():
+                next_quantiles = self.target(to(next_states)).float()
+                best = next_quantiles.mean(dim=2).argmax(dim=1)
+                rows = torch.arange(len(best), device=self.device)
+                target_quantiles = to(returns)[:, None] + to(discounts)[:, None] * next_quantiles[rows, best]
+            predicted = self.online(to(states)).float()[rows, to(actions)]
+        loss = quantile_huber_loss(predicted, target_quantiles)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.args.target_update == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return loss.item()
+
+    def autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.bf16)
+
+
+class TrainingGames:
+    """The games training plays side by side, with their frame stacks, lives, scores and frame counts."""
+
+    def __init__(self, env_id, n):
+        self.envs = make_vector_env(env_id, n)
+        self.n_actions = int(self.envs.single_action_space.n)
+        self.stack = atari_model.FrameStack(n)
+
+    def start(self, seed):
+        self.envs.action_space.seed(seed)
+        obs, info = self.envs.reset(seed=seed)
+        for e in range(len(obs)):
+            self.stack.reset(e, atari_model.preprocess(obs[e]))
+        self.first = np.ones(len(obs), dtype=bool)  # the newest frame of each stack begins a game
+        self.lives = info["lives"].copy()
+        self.frame_number = info["frame_number"].copy()
+        self.scores = np.zeros(len(obs))
+
+    def step(self, actions, replay):
+        """Play one step of every game and store it in `replay`; return (scores of the games that
+        ended, emulator frames played)."""
+        obs, rewards, terminated, truncated, info = self.envs.step(actions)
+        ended = terminated | truncated
+        life_lost = info["lives"] < self.lives
+        replay.add(self.stack.newest, self.first, actions, np.sign(rewards), terminated | life_lost)
+        self.scores += rewards
+        ended_scores = list(self.scores[ended])
+        self.scores[ended] = 0.0
+        # ALE's frame counter goes on across resets, so a game that restarted still counts right
+        frames_played = int((info["frame_number"] - self.frame_number).sum())
+        self.frame_number = info["frame_number"].copy()
+        self.lives = info["lives"].copy()
+        frames = np.stack([atari_model.preprocess(o) for o in obs])
+        self.stack.push(frames, ~ended)
+        for e in np.flatnonzero(ended):  # SAME_STEP autoreset: obs[e] is already the next game's first
+            self.stack.reset(e, frames[e])
+        self.first = ended
+        return ended_scores, frames_played
+
+    def close(self):
+        self.envs.close()
+
+
+class Stopwatch:
+    """Training hours over all starts: the checkpoint's, plus this start's so far."""
+
+    def __init__(self, progress):
+        self.progress, self.since = progress, time.time()
+
+    def hours(self):
+        return self.progress["hours"] + (time.time() - self.since) / 3600
+
+    def bank(self):
+        """Move this start's time so far into progress["hours"] (before a checkpoint)."""
+        self.progress["hours"], self.since = self.hours(), time.time()
+
+
+class LogWindow:
+    """What happened since the last row of train_log.csv: ended games, losses, speed."""
+
+    def __init__(self, step):
+        self.scores, self.losses, self.clock, self.step = [], [], time.time(), step
+
+    def row(self, progress, epsilon, hours):
+        """The CSV row for the window that ends now; starts the next window."""
+        now = time.time()
+        speed = (progress["step"] - self.step) / max(now - self.clock, 1e-9)
+        row = {"step": progress["step"], "frames": progress["frames"], "hours": round(hours, 4),
+               "games": progress["games"], "epsilon": round(epsilon, 4),
+               "loss": round(float(np.mean(self.losses)), 5) if self.losses else "",
+               "steps_per_s": round(speed, 1), "score_mean": "", "score_min": "", "score_max": ""}
+        if self.scores:
+            row.update(score_mean=round(float(np.mean(self.scores)), 1),
+                       score_min=min(self.scores), score_max=max(self.scores))
+        self.__init__(progress["step"])
+        return row
+
+
+def restore_options(args, state):
+    """The run's options come from its checkpoint; the adjustable ones may be given anew."""
+    for key in RUN_OPTIONS:  # options added since the checkpoint was written keep their value
+        if key in state["options"] and not (key in ADJUSTABLE_OPTIONS and key in getattr(args, "explicit", ())):
+            setattr(args, key, state["options"][key])
+
+
 def train(args):
     """Train a QR-DQN on args.env; return the path of the best model.
 
     Order of steps: (1) seed and build everything, or restore it all from the checkpoint;
     (2) each vector step: act epsilon-greedily, step the games, store the transition, update
-    the network every TRAIN_EVERY steps and the target network every TARGET_UPDATE updates;
+    the network every TRAIN_EVERY steps (and the target network every TARGET_UPDATE updates);
     (3) every LOG_EVERY steps a CSV row, every EVAL_EVERY steps an evaluation on the play
     environment (the best model is kept), every CHECKPOINT_MINUTES a checkpoint;
     (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint.
@@ -310,33 +464,20 @@ def train(args):
     # (1) build, or restore
     state = load_checkpoint(run.checkpoint) if args.resume else None
     if state is not None:
-        for key in RUN_OPTIONS:  # options added since the checkpoint was written keep their value
-            if key in state["options"] and not (key in ADJUSTABLE_OPTIONS and key in args.explicit):
-                setattr(args, key, state["options"][key])
+        restore_options(args, state)
     elif os.path.exists(run.checkpoint):
         raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
     rng = bot_common.seed_everything(args.seed)
-    envs = make_vector_env(args.env, args.num_envs)
-    n_actions = int(envs.single_action_space.n)
-    online = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
-    target = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
-    # the fused kernel makes one pass over the weights: 10 times faster than the default on a CPU
-    optimizer = torch.optim.Adam(online.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
+    games = TrainingGames(args.env, args.num_envs)
+    learner = Learner(games.n_actions, args, device)
     progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0,
                 "best_eval": -1.0, "evals": 0}
     if state is not None:
-        online.load_state_dict(state["online"])
-        target.load_state_dict(state["target"])
-        optimizer.load_state_dict(state["optimizer"])
-        for group in optimizer.param_groups:  # a checkpoint's own choice of kernel is not kept
-            group.update(fused=True, foreach=None)
         progress.update(state["progress"])
+        learner.load_state_dict(state, progress["updates"])
         rng.bit_generator.state = state["rng_numpy"]
         random.setstate(state["rng_python"])
         torch.set_rng_state(state["rng_torch"])
-    else:
-        target.load_state_dict(online.state_dict())
-    target.eval()
     run.start_logs(progress["step"])
     if progress["step"] >= args.steps:
         raise bot_common.UserError(f"the run in {args.out} is already at step {progress['step']}: "
@@ -345,99 +486,54 @@ def train(args):
     env_seed = args.seed + 1000 * progress["starts"]
     progress["starts"] += 1
     replay = ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
-    stack = atari_model.FrameStack(args.num_envs)
-    envs.action_space.seed(env_seed)
-    obs, info = envs.reset(seed=env_seed)
-    for e in range(args.num_envs):
-        stack.reset(e, atari_model.preprocess(obs[e]))
-    first = np.ones(args.num_envs, dtype=bool)
-    lives = info["lives"].copy()
-    last_frame_number = info["frame_number"].copy()
-    scores = np.zeros(args.num_envs)
-    ended_scores, losses = [], []
+    games.start(env_seed)
+    stopwatch, window = Stopwatch(progress), LogWindow(progress["step"])
+
+    def checkpoint():
+        stopwatch.bank()
+        progress["updates"] = learner.updates
+        save_checkpoint(run, {
+            "format": "bot_6_train-checkpoint-v1", "options": {k: getattr(args, k) for k in RUN_OPTIONS},
+            "progress": dict(progress), **learner.state_dict(), "rng_numpy": rng.bit_generator.state,
+            "rng_python": random.getstate(), "rng_torch": torch.get_rng_state()})
+
     stopping = []
     handler = lambda signum, frame: stopping.append(signum)
     previous_handlers = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def checkpoint():
-        progress["hours"] += (time.time() - clock[0]) / 3600
-        clock[0] = time.time()
-        save_checkpoint(run, {
-            "format": "bot_6_train-checkpoint-v1", "options": {k: getattr(args, k) for k in RUN_OPTIONS},
-            "progress": dict(progress), "online": online.state_dict(), "target": target.state_dict(),
-            "optimizer": optimizer.state_dict(), "rng_numpy": rng.bit_generator.state,
-            "rng_python": random.getstate(), "rng_torch": torch.get_rng_state()})
-
-    card = lambda: model_card(args, progress)
-
-    clock = [time.time()]
-    log_clock, log_step = time.time(), progress["step"]
-    last_checkpoint = time.time()
-    start_step = progress["step"]
+    last_checkpoint, start_step = time.time(), progress["step"]
     bar = tqdm_bar(args, progress["step"])
     try:
         # (2) the step loop
         while progress["step"] < args.steps and not stopping:
             epsilon = epsilon_at(progress["step"], args)
-            actions = rng.integers(n_actions, size=args.num_envs)
-            if epsilon < 1.0:
-                with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
-                    greedy = online.q_values(torch.from_numpy(stack.frames).to(device)).argmax(1).cpu().numpy()
-                actions = np.where(rng.random(args.num_envs) < epsilon, actions, greedy)
-            obs, rewards, terminated, truncated, info = envs.step(actions)
-            ended = terminated | truncated
-            life_lost = info["lives"] < lives
-            replay.add(stack.newest, first, actions, np.sign(rewards), terminated | life_lost)
-            scores += rewards
-            frame_number = info["frame_number"]
-            for e in np.flatnonzero(ended):  # the reset game's counter goes on from the final one
-                ended_scores.append(scores[e])
-                scores[e] = 0.0
-                progress["games"] += 1
-            progress["frames"] += int((frame_number - last_frame_number).sum())
-            last_frame_number = frame_number.copy()
-            lives = info["lives"].copy()
-            frames = np.stack([atari_model.preprocess(o) for o in obs])
-            stack.push(frames, ~ended)
-            for e in np.flatnonzero(ended):
-                stack.reset(e, frames[e])
-            first = ended
+            actions = learner.act(games.stack.frames, epsilon, rng)
+            ended_scores, frames_played = games.step(actions, replay)
+            window.scores += ended_scores
+            progress["games"] += len(ended_scores)
+            progress["frames"] += frames_played
             progress["step"] += args.num_envs
             bar.update(args.num_envs)
-
             if replay.size * args.num_envs >= args.learning_starts and replay.can_sample():
                 # one update per TRAIN_EVERY steps, whatever the number of games
                 for _ in range(crossed(progress["step"], args.num_envs, args.train_every)):
-                    losses.append(learn(online, target, optimizer, replay, args, device))
-                    progress["updates"] += 1
-                    if progress["updates"] % args.target_update == 0:
-                        target.load_state_dict(online.state_dict())
+                    window.losses.append(learner.learn(replay))
+                progress["updates"] = learner.updates
 
             # (3) logs, evaluation, checkpoints
             if crossed(progress["step"], args.num_envs, args.log_every):
-                now = time.time()
-                speed = (progress["step"] - log_step) / max(now - log_clock, 1e-9)
-                log_clock, log_step = now, progress["step"]
-                row = {"step": progress["step"], "frames": progress["frames"],
-                       "hours": round(progress["hours"] + (now - clock[0]) / 3600, 4),
-                       "games": progress["games"], "epsilon": round(epsilon, 4),
-                       "loss": round(float(np.mean(losses)), 5) if losses else "",
-                       "steps_per_s": round(speed, 1), "score_mean": "", "score_min": "", "score_max": ""}
-                if ended_scores:
-                    row.update(score_mean=round(float(np.mean(ended_scores)), 1),
-                               score_min=min(ended_scores), score_max=max(ended_scores))
+                row = window.row(progress, epsilon, stopwatch.hours())
+                if row["score_mean"] != "":
                     bar.set_postfix(score=row["score_mean"], refresh=False)
                 run.append(run.train_log, TRAIN_FIELDS, row)
-                ended_scores, losses = [], []
             if crossed(progress["step"], args.num_envs, args.eval_every):
-                evaluate(online, args, progress, run, card, clock, device)
+                evaluate(learner.online, args, progress, run, stopwatch, device)
             if time.time() - last_checkpoint > args.checkpoint_minutes * 60:
                 checkpoint()
                 last_checkpoint = time.time()
     finally:
         # (4) whatever happened, the progress so far is kept
         bar.close()
-        envs.close()
+        games.close()
         if progress["step"] > start_step:
             checkpoint()
             run.plot()
@@ -446,14 +542,14 @@ def train(args):
     if stopping:
         raise KeyboardInterrupt(progress["step"])
     if not os.path.exists(run.model):  # a run too short to reach an evaluation still leaves a model
-        evaluate(online, args, progress, run, card, clock, device)
+        evaluate(learner.online, args, progress, run, stopwatch, device)
     return run.model
 
 
-def model_card(args, progress):
+def model_card(args, progress, hours):
     """What the JSON card beside a model says of its training."""
     return {"env": args.env, "trained_steps": progress["step"], "trained_frames": progress["frames"],
-            "training_hours": round(progress["hours"], 3), "hardware": hardware(),
+            "training_hours": round(hours, 3), "hardware": hardware(),
             "algorithm": "QR-DQN, n-step returns, replay buffer, target network",
             "training_precision": "bf16 autocast" if args.bf16 else "fp32",
             "training_options": {k: getattr(args, k) for k in RUN_OPTIONS},
@@ -464,55 +560,37 @@ def export_last(args):
     """Write the checkpoint's online network as DIR/last.safetensors (with its card); return the path."""
     run = Run(args.out, args.model_name)
     state = load_checkpoint(run.checkpoint)
-    for key in RUN_OPTIONS:
-        if key in state["options"]:
-            setattr(args, key, state["options"][key])
+    restore_options(args, state)
     args.bf16 = use_bf16(args.precision, atari_model.pick_device(args.device))
     network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // args.n_quantiles,
                                    args.n_quantiles)
     network.load_state_dict(state["online"])
     path = os.path.join(args.out, "last.safetensors")
-    atari_model.save_model(network, path, model_card(args, state["progress"]))
+    progress = state["progress"]
+    atari_model.save_model(network, path, model_card(args, progress, progress["hours"]))
     return path
 
 
-def learn(online, target, optimizer, replay, args, device):
-    """One gradient step on the quantile Huber loss of a replayed n-step batch."""
-    states, actions, returns, discounts, next_states = replay.sample(args.batch_size)
-    to = lambda a: torch.from_numpy(a).to(device)
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
-        with torch.no_grad():
-            next_quantiles = target(to(next_states)).float()
-            best = next_quantiles.mean(dim=2).argmax(dim=1)
-            rows = torch.arange(len(best), device=device)
-            target_quantiles = to(returns)[:, None] + to(discounts)[:, None] * next_quantiles[rows, best]
-        predicted = online(to(states)).float()[rows, to(actions)]
-    loss = quantile_huber_loss(predicted, target_quantiles)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(online.parameters(), args.max_grad_norm)
-    optimizer.step()
-    return loss.item()
-
-
-def evaluate(online, args, progress, run, card, clock, device):
+def evaluate(online, args, progress, run, stopwatch, device):
     """Play EVAL_GAMES full games on the play environment; keep the model if it is the best yet."""
     online.eval()
     scores, _ = bot_6_dqn.play(online, args.eval_games, seed=10_000 + progress["evals"], env_id=args.env,
                                device=device, max_steps=args.eval_max_steps)
     online.train()
     progress["evals"] += 1
-    mean = float(np.mean(scores))
-    hours = progress["hours"] + (time.time() - clock[0]) / 3600
+    mean, hours = float(np.mean(scores)), stopwatch.hours()
     run.append(run.eval_log, EVAL_FIELDS, {
         "step": progress["step"], "frames": progress["frames"], "hours": round(hours, 4),
         "games": len(scores), "score_mean": round(mean, 1), "score_std": round(float(np.std(scores)), 1),
         "score_min": min(scores), "score_max": max(scores)})
     print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
           f"(best so far {max(mean, progress['best_eval']):.1f})", file=sys.stderr, flush=True)
+    card = dict(model_card(args, progress, hours), evaluation={"games": len(scores), "mean": round(mean, 1)})
+    # every evaluated network is kept, so that a longer evaluation can choose among them later
+    atari_model.save_model(online, run.evaluated(progress["step"]), card)
     if mean > progress["best_eval"] or not os.path.exists(run.model):
         progress["best_eval"] = max(mean, progress["best_eval"])
-        atari_model.save_model(online, run.model, dict(card(), training_hours=round(hours, 3)))
+        atari_model.save_model(online, run.model, card)
     run.plot()
 
 

@@ -170,6 +170,10 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     model = out / "SpaceInvaders-v0.safetensors"
     card = atari_model.read_card(str(model))
     assert card["env"] == "SpaceInvaders-v0" and card["trained_steps"] > 0
+    evaluated = sorted(os.listdir(out / "evaluated"))  # every evaluation's network is kept
+    assert evaluated == ["step-000001600.json", "step-000001600.safetensors",
+                         "step-000003200.json", "step-000003200.safetensors"]
+    assert atari_model.read_card(str(out / "evaluated" / evaluated[1]))["evaluation"]["games"] == 1
     played = run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100)
     play_lines(played, 1)
 
@@ -178,6 +182,24 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     last = out / "last.safetensors"
     assert atari_model.read_card(str(last))["trained_steps"] == 3200
     play_lines(run("bot_6_dqn.py", "--model", last, "--episodes", 1, "--max-steps", 50), 1)
+
+
+def test_training_is_deterministic(run, tmp_path):
+    """The same seed gives the same games, losses and weights (timing columns aside)."""
+    short = ["--threads", 1, "--steps", 1200, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
+             "--eval-every", 1200, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
+             "--epsilon-steps", 800, "--seed", 3]
+    runs = []
+    for name in ("a", "b"):
+        result = run("bot_6_train.py", "--out", tmp_path / name, *short)
+        assert result.returncode == 0, result.stderr
+        rows = read_rows(tmp_path / name / "train_log.csv")
+        runs.append(([{k: v for k, v in r.items() if k not in ("hours", "steps_per_s")} for r in rows],
+                     torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)))
+    (rows_a, state_a), (rows_b, state_b) = runs
+    assert rows_a == rows_b and any(r["loss"] for r in rows_a)
+    assert state_a["progress"]["updates"] > 0
+    assert all(torch.equal(state_a["online"][k], state_b["online"][k]) for k in state_a["online"])
 
 
 def test_resume_without_checkpoint(run, tmp_path):
