@@ -491,7 +491,6 @@ def train(args):
 
     def checkpoint():
         stopwatch.bank()
-        progress["updates"] = learner.updates
         save_checkpoint(run, {
             "format": "bot_6_train-checkpoint-v1", "options": {k: getattr(args, k) for k in RUN_OPTIONS},
             "progress": dict(progress), **learner.state_dict(), "rng_numpy": rng.bit_generator.state,
