@@ -266,7 +266,8 @@ def plot_curve(train_log, eval_log, png):
     for ax, x_key, scale in ((by_frames, "frames", 1e6), (by_hours, "hours", 1.0)):
         if evals:
             x, mean, std = column(evals, x_key, scale), column(evals, "score_mean"), column(evals, "score_std")
-            ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({evals[-1]['games']} games: mean, ± 1 std)")
+            games = "/".join(sorted({r["games"] for r in evals}, key=int))  # the count may change on resume
+            ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({games} games: mean, ± 1 std)")
             ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
         ax.axhline(148, color="grey", linestyle=":", linewidth=1, label="random agent (148)")
         ax.grid(alpha=0.3)
