@@ -263,10 +263,10 @@ def plot_curve(train_log, eval_log, png):
     if train:
         by_frames.plot(column(train, "frames", 1e6), column(train, "score_mean"), color="tab:blue", alpha=0.5,
                        linewidth=1, label="training games (epsilon-greedy)")
+    games = "/".join(sorted({r["games"] for r in evals}, key=int))  # the count may change on resume
     for ax, x_key, scale in ((by_frames, "frames", 1e6), (by_hours, "hours", 1.0)):
         if evals:
             x, mean, std = column(evals, x_key, scale), column(evals, "score_mean"), column(evals, "score_std")
-            games = "/".join(sorted({r["games"] for r in evals}, key=int))  # the count may change on resume
             ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({games} games: mean, ± 1 std)")
             ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
         ax.axhline(148, color="grey", linestyle=":", linewidth=1, label="random agent (148)")
@@ -492,6 +492,7 @@ def train(args):
 
     def checkpoint():
         stopwatch.bank()
+        progress["updates"] = learner.updates  # the learner counts them; the checkpoint keeps them
         save_checkpoint(run, {
             "format": "bot_6_train-checkpoint-v1", "options": {k: getattr(args, k) for k in RUN_OPTIONS},
             "progress": dict(progress), **learner.state_dict(), "rng_numpy": rng.bit_generator.state,
@@ -517,7 +518,6 @@ def train(args):
                 # one update per TRAIN_EVERY steps, whatever the number of games
                 for _ in range(crossed(progress["step"], args.num_envs, args.train_every)):
                     window.losses.append(learner.learn(replay))
-                progress["updates"] = learner.updates
 
             # (3) logs, evaluation, checkpoints
             if crossed(progress["step"], args.num_envs, args.log_every):
