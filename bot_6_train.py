@@ -18,6 +18,7 @@ per step), through gymnasium's vector API, with the preprocessing of atari_model
 
 import argparse
 import csv
+import glob
 import json
 import os
 import platform
@@ -216,8 +217,7 @@ class Run:
         self.model = os.path.join(out, model_name + ".safetensors")
 
     def evaluated(self, step):
-        """Where the network evaluated at `step` is kept."""
-        os.makedirs(os.path.join(self.out, "evaluated"), exist_ok=True)
+        """Where the network evaluated at `step` is kept (in the folder OUT/evaluated)."""
         return os.path.join(self.out, "evaluated", f"step-{step:09d}.safetensors")
 
     def start_logs(self, step):
@@ -571,6 +571,32 @@ def export_last(args):
     return path
 
 
+def export_average(args):
+    """Write the mean of the weights of the newest `--average` evaluated networks as OUT/average.safetensors.
+
+    Networks of one run a few hundred thousand steps apart lie close enough together that their
+    mean is a network too, and often a steadier player than any one of them (weight averaging,
+    as in stochastic weight averaging); its card is the newest network's, plus what was averaged.
+    """
+    kept = sorted(glob.glob(os.path.join(args.out, "evaluated", "step-*.safetensors")))
+    if len(kept) < args.average:
+        raise bot_common.UserError(f"--average {args.average}: {args.out}/evaluated holds {len(kept)} "
+                                   "evaluated networks; ask for fewer, or train on")
+    chosen = kept[-args.average:]
+    networks = [atari_model.load_model(path) for path in chosen]
+    if len({tuple(sorted(n.config().items())) for n in networks}) > 1:
+        raise bot_common.UserError(f"--average: the networks in {args.out}/evaluated differ in shape")
+    average = atari_model.QNetwork(networks[0].n_actions, networks[0].n_quantiles)
+    average.load_state_dict({key: torch.stack([n.state_dict()[key] for n in networks]).mean(dim=0)
+                             for key in average.state_dict()})
+    card = atari_model.read_card(chosen[-1])
+    card.pop("evaluation", None)  # that score was the newest network's, not the average's
+    card["averaged"] = {"rule": "mean of the weights", "networks": [os.path.basename(p) for p in chosen]}
+    path = os.path.join(args.out, "average.safetensors")
+    atari_model.save_model(average, path, card)
+    return path
+
+
 def evaluate(online, args, progress, run, stopwatch, device):
     """Play EVAL_GAMES full games on the play environment; keep the model if it is the best yet."""
     online.eval()
@@ -587,7 +613,9 @@ def evaluate(online, args, progress, run, stopwatch, device):
           f"(best so far {max(mean, progress['best_eval']):.1f})", file=sys.stderr, flush=True)
     card = dict(model_card(args, progress, hours), evaluation={"games": len(scores), "mean": round(mean, 1)})
     # every evaluated network is kept, so that a longer evaluation can choose among them later
-    atari_model.save_model(online, run.evaluated(progress["step"]), card)
+    kept = run.evaluated(progress["step"])
+    os.makedirs(os.path.dirname(kept), exist_ok=True)
+    atari_model.save_model(online, kept, card)
     if mean > progress["best_eval"] or not os.path.exists(run.model):
         progress["best_eval"] = max(mean, progress["best_eval"])
         atari_model.save_model(online, run.model, card)
@@ -612,6 +640,9 @@ def parse_args(argv):
     add("--resume", action="store_true", help="continue the run whose checkpoint is in --out")
     add("--export", action="store_true",
         help="write the checkpoint's current network as OUT/last.safetensors (with its card) and exit")
+    add("--average", type=pos, metavar="K", default=None,
+        help="write the mean of the weights of the newest K networks in OUT/evaluated as "
+             "OUT/average.safetensors (with its card) and exit")
     add("--threads", type=pos, default=os.cpu_count() or 1, help="CPU threads for torch")
     add("--seed", type=bot_common.seed_int, default=0, help="seed for every random number generator")
     add("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where the network runs")
@@ -639,10 +670,14 @@ def parse_args(argv):
     add("--eval-max-steps", type=pos, default=EVAL_MAX_STEPS, help="cut evaluation games short after this many steps")
     add("--log-every", type=pos, default=LOG_EVERY, help="steps between rows of train_log.csv")
     add("--checkpoint-minutes", type=posf, default=CHECKPOINT_MINUTES, help="minutes between checkpoints")
-    args = parser.parse_args(argv)
-    given = sys.argv[1:] if argv is None else [str(a) for a in argv]
-    args.explicit = {action.dest for action in parser._actions
-                     if any(a == o or a.startswith(o + "=") for o in action.option_strings for a in given)}
+    # argparse leaves an attribute that the namespace already has alone unless the option is
+    # given, so a placeholder tells the adjustable options given on the command line apart
+    unset = object()
+    args = parser.parse_args(argv, argparse.Namespace(**{key: unset for key in ADJUSTABLE_OPTIONS}))
+    args.explicit = {key for key in ADJUSTABLE_OPTIONS if getattr(args, key) is not unset}
+    for key in ADJUSTABLE_OPTIONS:
+        if key not in args.explicit:
+            setattr(args, key, parser.get_default(key))
     return args
 
 
@@ -650,8 +685,8 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         bot_common.check_env_id(args.env)
-        if args.export:
-            print(f"wrote {export_last(args)}")
+        if args.export or args.average:
+            print(f"wrote {export_average(args) if args.average else export_last(args)}")
             return
         model = train(args)
     except bot_common.UserError as error:

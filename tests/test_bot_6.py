@@ -183,6 +183,19 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     assert atari_model.read_card(str(last))["trained_steps"] == 3200
     play_lines(run("bot_6_dqn.py", "--model", last, "--episodes", 1, "--max-steps", 50), 1)
 
+    averaged = run("bot_6_train.py", "--out", out, "--average", 2)  # the mean of both evaluated networks
+    assert averaged.returncode == 0, averaged.stderr
+    average = out / "average.safetensors"
+    card = atari_model.read_card(str(average))
+    assert card["averaged"]["networks"] == evaluated[1::2] and card["trained_steps"] == 3200
+    assert "evaluation" not in card
+    first, second = (atari_model.load_model(str(out / "evaluated" / name)).state_dict() for name in evaluated[1::2])
+    mean = atari_model.load_model(str(average)).state_dict()
+    assert all(torch.allclose(mean[k], (first[k] + second[k]) / 2) for k in mean)
+    play_lines(run("bot_6_dqn.py", "--model", average, "--episodes", 1, "--max-steps", 50), 1)
+    too_many = run("bot_6_train.py", "--out", out, "--average", 3)
+    assert too_many.returncode == 1 and "holds 2 evaluated networks" in too_many.stderr.strip().splitlines()[-1]
+
 
 def test_training_is_deterministic(run, tmp_path):
     """The same seed gives the same games, losses and weights (timing columns aside)."""
@@ -200,6 +213,21 @@ def test_training_is_deterministic(run, tmp_path):
     assert rows_a == rows_b and any(r["loss"] for r in rows_a)
     assert state_a["progress"]["updates"] > 0
     assert all(torch.equal(state_a["online"][k], state_b["online"][k]) for k in state_a["online"])
+
+
+def test_resume_keeps_the_run_options():
+    """On --resume the checkpoint's options win, except the adjustable ones given anew."""
+    import bot_6_train
+
+    saved = vars(bot_6_train.parse_args(["--eval-games", "8", "--learning-rate", "0.001"])).copy()
+    state = {"options": {k: saved[k] for k in bot_6_train.RUN_OPTIONS}}
+    args = bot_6_train.parse_args(["--eval-games", "32", "--learning-rate", "0.5", "--train-every", "4"])
+    assert args.explicit == {"eval_games"}
+    bot_6_train.restore_options(args, state)
+    assert (args.eval_games, args.learning_rate, args.train_every) == (32, 0.001, bot_6_train.TRAIN_EVERY)
+    args = bot_6_train.parse_args([])  # not given: the checkpoint's value, not the default
+    bot_6_train.restore_options(args, state)
+    assert args.eval_games == 8 and args.eval_every == bot_6_train.EVAL_EVERY
 
 
 def test_resume_without_checkpoint(run, tmp_path):
