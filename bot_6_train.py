@@ -215,10 +215,11 @@ class Run:
         self.eval_log = os.path.join(out, "eval_log.csv")
         self.curve = os.path.join(out, "learning_curve.png")
         self.model = os.path.join(out, model_name + ".safetensors")
+        self.evaluated_dir = os.path.join(out, "evaluated")
 
     def evaluated(self, step):
-        """Where the network evaluated at `step` is kept (in the folder OUT/evaluated)."""
-        return os.path.join(self.out, "evaluated", f"step-{step:09d}.safetensors")
+        """Where the network evaluated at `step` is kept."""
+        return os.path.join(self.evaluated_dir, f"step-{step:09d}.safetensors")
 
     def start_logs(self, step):
         """Keep log rows up to `step` (the checkpoint's): the curve stays continuous over resumes."""
@@ -578,17 +579,19 @@ def export_average(args):
     mean is a network too, and often a steadier player than any one of them (weight averaging,
     as in stochastic weight averaging); its card is the newest network's, plus what was averaged.
     """
-    kept = sorted(glob.glob(os.path.join(args.out, "evaluated", "step-*.safetensors")))
+    folder = Run(args.out, args.model_name).evaluated_dir
+    kept = sorted(glob.glob(os.path.join(folder, "step-*.safetensors")))  # zero-padded: oldest first
     if len(kept) < args.average:
-        raise bot_common.UserError(f"--average {args.average}: {args.out}/evaluated holds {len(kept)} "
+        raise bot_common.UserError(f"--average {args.average}: {folder} holds {len(kept)} "
                                    "evaluated networks; ask for fewer, or train on")
     chosen = kept[-args.average:]
     networks = [atari_model.load_model(path) for path in chosen]
-    if len({tuple(sorted(n.config().items())) for n in networks}) > 1:
-        raise bot_common.UserError(f"--average: the networks in {args.out}/evaluated differ in shape")
-    average = atari_model.QNetwork(networks[0].n_actions, networks[0].n_quantiles)
-    average.load_state_dict({key: torch.stack([n.state_dict()[key] for n in networks]).mean(dim=0)
-                             for key in average.state_dict()})
+    if any(n.config() != networks[0].config() for n in networks):
+        raise bot_common.UserError(f"--average: the networks in {folder} differ in shape")
+    states = [n.state_dict() for n in networks]
+    average = atari_model.QNetwork(**networks[0].config())
+    average.load_state_dict({key: torch.stack([state[key] for state in states]).mean(dim=0)
+                             for key in states[0]})
     card = atari_model.read_card(chosen[-1])
     card.pop("evaluation", None)  # that score was the newest network's, not the average's
     card["averaged"] = {"rule": "mean of the weights", "networks": [os.path.basename(p) for p in chosen]}
@@ -613,9 +616,8 @@ def evaluate(online, args, progress, run, stopwatch, device):
           f"(best so far {max(mean, progress['best_eval']):.1f})", file=sys.stderr, flush=True)
     card = dict(model_card(args, progress, hours), evaluation={"games": len(scores), "mean": round(mean, 1)})
     # every evaluated network is kept, so that a longer evaluation can choose among them later
-    kept = run.evaluated(progress["step"])
-    os.makedirs(os.path.dirname(kept), exist_ok=True)
-    atari_model.save_model(online, kept, card)
+    os.makedirs(run.evaluated_dir, exist_ok=True)
+    atari_model.save_model(online, run.evaluated(progress["step"]), card)
     if mean > progress["best_eval"] or not os.path.exists(run.model):
         progress["best_eval"] = max(mean, progress["best_eval"])
         atari_model.save_model(online, run.model, card)
@@ -674,10 +676,12 @@ def parse_args(argv):
     # given, so a placeholder tells the adjustable options given on the command line apart
     unset = object()
     args = parser.parse_args(argv, argparse.Namespace(**{key: unset for key in ADJUSTABLE_OPTIONS}))
-    args.explicit = {key for key in ADJUSTABLE_OPTIONS if getattr(args, key) is not unset}
+    args.explicit = set()
     for key in ADJUSTABLE_OPTIONS:
-        if key not in args.explicit:
+        if getattr(args, key) is unset:
             setattr(args, key, parser.get_default(key))
+        else:
+            args.explicit.add(key)
     return args
 
 
