@@ -16,6 +16,7 @@ file's metadata and in a small JSON file beside it. Nothing is ever unpickled.
 
 import json
 import os
+import shutil
 
 import cv2
 import numpy as np
@@ -124,6 +125,12 @@ def save_model(network, path, card):
     metadata = {"format": FORMAT, "network": json.dumps(network.config())}
     bot_common.atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
     write_card(path, card)
+
+
+def copy_model(source, destination):
+    """Copy a saved model and its card, each atomically (no second serialisation of the weights)."""
+    bot_common.atomic_write(destination, lambda tmp: shutil.copyfile(source, tmp))
+    write_card(destination, read_card(source))
 
 
 def write_card(model_path, card):

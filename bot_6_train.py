@@ -666,7 +666,7 @@ def evaluate(online, args, progress, run, stopwatch, device):
     os.makedirs(run.evaluated_dir, exist_ok=True)
     atari_model.save_model(online, run.evaluated(progress["step"]), card)
     if is_best:
-        atari_model.save_model(online, run.model, card)
+        atari_model.copy_model(run.evaluated(progress["step"]), run.model)
     run.plot()
 
 
@@ -686,9 +686,11 @@ def parse_args(argv):
     add("--steps", type=pos, default=STEPS, help="environment steps in all (the run's total, also on --resume)")
     add("--out", default=OUT_DIR, help="folder for the checkpoint, logs, curve and best model")
     add("--resume", action="store_true", help="continue the run whose checkpoint is in --out")
-    add("--export", action="store_true",
+    # the two export modes each write one file and exit, so asking for both is a mistake
+    export_mode = parser.add_mutually_exclusive_group()
+    export_mode.add_argument("--export", action="store_true",
         help="write the checkpoint's current network as OUT/last.safetensors (with its card) and exit")
-    add("--average", type=pos, metavar="K", default=None,
+    export_mode.add_argument("--average", type=pos, metavar="K", default=None,
         help="write the mean of the weights of the newest K networks in OUT/evaluated as "
              "OUT/average.safetensors (with its card) and exit")
     add("--threads", type=pos, default=os.cpu_count() or 1, help="CPU threads for torch")
@@ -737,8 +739,11 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         bot_common.check_env_id(args.env)
-        if args.export or args.average:
-            print(f"wrote {export_average(args) if args.average else export_last(args)}")
+        if args.average:
+            print(f"wrote {export_average(args)}")
+            return
+        if args.export:
+            print(f"wrote {export_last(args)}")
             return
         model = train(args)
     except bot_common.UserError as error:

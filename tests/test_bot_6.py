@@ -126,6 +126,10 @@ def test_bad_options(run):
         result = run("bot_6_dqn.py", *args)
         assert result.returncode != 0 and "Traceback" not in result.stderr
         assert "error" in result.stderr.strip().splitlines()[-1]
+    for args, message in ((["--steps", "0"], "--steps"), (["--export", "--average", "2"], "not allowed with")):
+        result = run("bot_6_train.py", *args)
+        assert result.returncode == 2 and "Traceback" not in result.stderr
+        assert message in result.stderr.strip().splitlines()[-1]
 
 
 def read_rows(path):
@@ -182,6 +186,8 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     assert evaluated == ["step-000001600.json", "step-000001600.safetensors",
                          "step-000003200.json", "step-000003200.safetensors"]
     assert atari_model.read_card(str(out / "evaluated" / evaluated[1]))["evaluation"]["games"] == 1
+    best = out / "evaluated" / f"step-{card['trained_steps']:09d}.safetensors"  # the best is a copy of one
+    assert best.read_bytes() == model.read_bytes() and atari_model.read_card(str(best)) == card
     played = run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100)
     play_lines(played, 1)
 
