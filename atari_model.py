@@ -128,9 +128,9 @@ def save_model(network, path, card):
 
 
 def copy_model(source, destination):
-    """Copy a saved model and its card, each atomically (no second serialisation of the weights)."""
-    bot_common.atomic_write(destination, lambda tmp: shutil.copyfile(source, tmp))
-    write_card(destination, read_card(source))
+    """Copy a saved model and its card byte for byte, each atomically (nothing is serialised again)."""
+    for src, dst in ((source, destination), (card_path(source), card_path(destination))):
+        bot_common.atomic_write(dst, lambda tmp, src=src: shutil.copyfile(src, tmp))
 
 
 def write_card(model_path, card):

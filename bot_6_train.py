@@ -277,18 +277,19 @@ def plot_curve(train_log, eval_log, png):
 
     train, evals = read(train_log), read(eval_log)
     fig, (by_frames, by_hours) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    axes = ((by_frames, "frames", 1e6), (by_hours, "hours", 1.0))  # each panel: its x column and scale
     if train:
         by_frames.plot(column(train, "frames", 1e6), column(train, "score_mean"), color="tab:blue", alpha=0.5,
                        linewidth=1, label="training games (epsilon-greedy)")
         for before, row in zip(train, train[1:]):  # where a resume lowered (or raised) the learning rate
             if row.get("learning_rate") != before.get("learning_rate"):
-                for ax, x_key, scale in ((by_frames, "frames", 1e6), (by_hours, "hours", 1.0)):
+                for ax, x_key, scale in axes:
                     ax.axvline(float(before[x_key]) / scale, color="tab:green", linestyle="--", linewidth=1)
                 by_frames.annotate(f"lr {float(row['learning_rate']):g}", (float(before["frames"]) / 1e6, 0),
                                    xycoords=("data", "axes fraction"), xytext=(3, 3), textcoords="offset points",
                                    fontsize=8, color="tab:green")
     games = "/".join(sorted({r["games"] for r in evals}, key=int))  # the count may change on resume
-    for ax, x_key, scale in ((by_frames, "frames", 1e6), (by_hours, "hours", 1.0)):
+    for ax, x_key, scale in axes:
         if evals:
             x, mean, std = column(evals, x_key, scale), column(evals, "score_mean"), column(evals, "score_std")
             ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({games} games: mean, ± 1 std)")
@@ -664,9 +665,10 @@ def evaluate(online, args, progress, run, stopwatch, device):
     card = dict(model_card(args, progress, hours), evaluation={"games": len(scores), "mean": round(mean, 1)})
     # every evaluated network is kept, so that a longer evaluation can choose among them later
     os.makedirs(run.evaluated_dir, exist_ok=True)
-    atari_model.save_model(online, run.evaluated(progress["step"]), card)
+    kept = run.evaluated(progress["step"])
+    atari_model.save_model(online, kept, card)
     if is_best:
-        atari_model.copy_model(run.evaluated(progress["step"]), run.model)
+        atari_model.copy_model(kept, run.model)
     run.plot()
 
 
