@@ -74,6 +74,7 @@ ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
 SCHEDULED_OPTIONS = ("learning_rate",)
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
                 "loss", "steps_per_s", "learning_rate"]
+PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
 
 
@@ -294,7 +295,10 @@ def plot_curve(train_log, eval_log, png):
             x, mean, std = column(evals, x_key, scale), column(evals, "score_mean"), column(evals, "score_std")
             ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({games} games: mean, ± 1 std)")
             ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
-        ax.axhline(148, color="grey", linestyle=":", linewidth=1, label="random agent (148)")
+        for score, who in PUBLISHED_SCORES:
+            ax.axhline(score, color="grey", linestyle=":", linewidth=1)
+            ax.annotate(f"{who} ({score})", (1, score), xycoords=("axes fraction", "data"), xytext=(-3, 3),
+                        textcoords="offset points", ha="right", fontsize=8, color="grey")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", fontsize=8)
     by_frames.set_xlabel("emulator frames (millions)")
