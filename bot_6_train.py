@@ -74,8 +74,8 @@ ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
 SCHEDULED_OPTIONS = ("learning_rate",)
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
                 "loss", "steps_per_s", "learning_rate"]
-PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
+PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
 
 
 class ReplayBuffer:
@@ -300,7 +300,8 @@ def plot_curve(train_log, eval_log, png):
             ax.annotate(f"{who} ({score})", (1, score), xycoords=("axes fraction", "data"), xytext=(-3, 3),
                         textcoords="offset points", ha="right", fontsize=8, color="grey")
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # the hours panel has nothing to name before the first evaluation
+            ax.legend(loc="upper left", fontsize=8)
     by_frames.set_xlabel("emulator frames (millions)")
     by_frames.set_ylabel("game score (all lives)")
     by_hours.set_xlabel("training hours")
