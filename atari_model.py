@@ -6,9 +6,10 @@ Everything that decides what the network sees lives here, so that `bot_6_dqn.py`
 * each RGB frame of 210x160 pixels becomes one 84x84 grey uint8 image (`preprocess`);
 * the network sees the last 4 such images stacked (`FrameStack`); at the start of a game the
   stack is filled with copies of the first image;
-* the network maps that stack to a distribution of returns for each action, represented by
-  `n_quantiles` quantiles (QR-DQN); the Q-value of an action is the mean of its quantiles,
-  and the agent acts by argmax of Q.
+* the network maps that stack to a distribution of returns for each action, represented
+  either by `n_quantiles` quantiles (QR-DQN; Q is their mean) or by probabilities over
+  `n_atoms` fixed returns from -v_max to v_max (C51; Q is the expected return); the agent
+  acts by argmax of Q.
 
 Weights are stored as safetensors, with the network's shape and the preprocessing in the
 file's metadata and in a small JSON file beside it. Nothing is ever unpickled.
@@ -27,7 +28,8 @@ import bot_common
 
 FRAME_SIZE = 84  # frames are downsampled to 84x84, as the tutorial's model expected
 STACK = 4  # the last 4 frames are stacked, the tutorial's second input constraint
-FORMAT = "spaceinvaders-qrdqn-v1"  # identifies files written by this module
+FORMAT = "spaceinvaders-dqn-v2"  # identifies files written by this module
+READABLE_FORMATS = (FORMAT, "spaceinvaders-qrdqn-v1")  # v1: quantile heads only, same tensors
 PREPROCESSING = {
     "frame_size": FRAME_SIZE,
     "stack": STACK,
@@ -77,12 +79,23 @@ class FrameStack:
 
 
 class QNetwork(nn.Module):
-    """The Nature DQN torso with a quantile head: uint8 [B, 4, 84, 84] -> quantiles [B, A, N]."""
+    """The Nature DQN torso with a distributional head: uint8 [B, 4, 84, 84] -> [B, A, N].
 
-    def __init__(self, n_actions, n_quantiles):
+    Give `n_quantiles` for a quantile head (QR-DQN: N quantiles of the return) or `n_atoms`
+    for a categorical one (C51: N logits of the probabilities of the returns `support`, evenly
+    spaced from -v_max to v_max).
+    """
+
+    def __init__(self, n_actions, n_quantiles=None, n_atoms=None, v_max=10.0):
         super().__init__()
+        if (n_quantiles is None) == (n_atoms is None):
+            raise ValueError("a QNetwork has either n_quantiles or n_atoms")
         self.n_actions = n_actions
-        self.n_quantiles = n_quantiles
+        self.n_quantiles, self.n_atoms, self.v_max = n_quantiles, n_atoms, float(v_max)
+        self.categorical = n_atoms is not None
+        n_outputs = self.n_outputs = n_atoms if self.categorical else n_quantiles
+        # a buffer moves with the network but is never trained, and not stored: it follows from v_max
+        self.register_buffer("support", torch.linspace(-self.v_max, self.v_max, n_atoms or 1), persistent=False)
         self.torso = nn.Sequential(
             nn.Conv2d(STACK, 32, kernel_size=8, stride=4), nn.ReLU(inplace=True),
             nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(inplace=True),
@@ -90,21 +103,33 @@ class QNetwork(nn.Module):
             nn.Flatten(),
             nn.Linear(64 * 7 * 7, 512), nn.ReLU(inplace=True),
         )
-        self.head = nn.Linear(512, n_actions * n_quantiles)
+        self.head = nn.Linear(512, n_actions * n_outputs)
         # channels_last runs the convolutions about twice as fast on CPUs
         self.to(memory_format=torch.channels_last)
 
     def forward(self, frames):
         # the layout change is cheaper on the uint8 frames than on their float copy
         x = frames.contiguous(memory_format=torch.channels_last).float().div_(255.0)
-        return self.head(self.torso(x)).view(-1, self.n_actions, self.n_quantiles)
+        return self.head(self.torso(x)).view(-1, self.n_actions, self.n_outputs)
 
     def q_values(self, frames):
-        """Q(s, a): the mean of the return quantiles, [B, A]."""
+        """Q(s, a), [B, A]: the mean of the quantiles, or the expected return of the categorical head."""
+        if self.categorical:
+            return self.forward(frames).float().softmax(dim=2) @ self.support
         return self.forward(frames).mean(dim=2)
 
     def config(self):
+        """What rebuilds the network: QNetwork(**config())."""
+        if self.categorical:
+            return {"n_actions": self.n_actions, "n_atoms": self.n_atoms, "v_max": self.v_max}
         return {"n_actions": self.n_actions, "n_quantiles": self.n_quantiles}
+
+
+def network_shape(config):
+    """The head's part of a network description (n_quantiles, or n_atoms and v_max), checked."""
+    if "n_atoms" in config:
+        return {"n_atoms": int(config["n_atoms"]), "v_max": float(config["v_max"])}
+    return {"n_quantiles": int(config["n_quantiles"])}
 
 
 def parameter_count(module):
@@ -157,7 +182,7 @@ def load_model(path, device="cpu"):
     """Load a network saved by `save_model`. Raises ModelError with a one-line explanation."""
     from safetensors import SafetensorError, safe_open
 
-    hint = "train one with bot_6_train.py, or pass --model models/SpaceInvaders-v0.safetensors"
+    hint = "train one with bot_6_train.py, or use the shipped models/SpaceInvaders-v0.safetensors"
     if not os.path.isfile(path):
         raise ModelError(f"model file {path} not found: {hint}")
     try:
@@ -169,11 +194,11 @@ def load_model(path, device="cpu"):
             f"{path} is not a readable safetensors model ({str(error).splitlines()[0][:80]}); "
             f"it may be truncated or of another format: {hint}"
         ) from None
-    if metadata.get("format") != FORMAT:
+    if metadata.get("format") not in READABLE_FORMATS:
         raise ModelError(f"{path} is a safetensors file but not a {FORMAT} model: {hint}")
     try:
         config = json.loads(metadata["network"])
-        network = QNetwork(int(config["n_actions"]), int(config["n_quantiles"]))
+        network = QNetwork(int(config["n_actions"]), **network_shape(config))
     except (KeyError, ValueError, TypeError):
         raise ModelError(f"{path} has no valid network description in its metadata: {hint}") from None
     expected = network.state_dict()

@@ -105,21 +105,26 @@ def write_video(path, rgb_frames):
     bot_common.atomic_write(path, write)
 
 
-def parse_args(argv):
-    parser = bot_common.make_parser(__doc__, NUM_EPISODES)
-    parser.add_argument("--model", default=MODEL_PATH, help="safetensors weights (default: %(default)s)")
+def add_play_options(parser):
+    """How the games are played: options shared with bot_6_compare.py."""
     parser.add_argument("--env", default=ENV_ID, help="Atari environment id (default %(default)s)")
     parser.add_argument("--epsilon", type=bot_common.probability, default=EVAL_EPSILON,
                         help="probability of a random action at each step (default %(default)s)")
     parser.add_argument("--max-steps", type=bot_common.positive_int, default=None,
                         help="end each game after this many agent steps (default: play to the end)")
-    parser.add_argument("--record", metavar="PATH", default=None,
-                        help="write a video of the first game (.mp4, .avi or .gif)")
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                         help="where the network runs (default auto: cuda when present)")
     parser.add_argument("--threads", type=bot_common.positive_int, default=os.cpu_count() or 1,
                         help="CPU threads for the network (default: the number of cores, %(default)s); "
                              "use 1 while another program keeps the cores busy")
+
+
+def parse_args(argv):
+    parser = bot_common.make_parser(__doc__, NUM_EPISODES)
+    parser.add_argument("--model", default=MODEL_PATH, help="safetensors weights (default: %(default)s)")
+    add_play_options(parser)
+    parser.add_argument("--record", metavar="PATH", default=None,
+                        help="write a video of the first game (.mp4, .avi or .gif)")
     parser.add_argument("--save-score", action="store_true",
                         help="write the measured mean and standard deviation into the model's JSON card")
     args = parser.parse_args(argv)

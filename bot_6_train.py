@@ -1,11 +1,13 @@
-"""Bot 6, training -- how the SpaceInvaders network in models/ was made: QR-DQN with replay and a target network.
+"""Bot 6, training -- how the SpaceInvaders network in models/ was made: QR-DQN or C51 with replay and a target network.
 
 The tutorial's two fixes for deep Q-learning are both here: a replay buffer (train on random
 past transitions, not on the correlated stream of the last few) and a target network (a frozen
 copy that computes the labels, refreshed every TARGET_UPDATE updates). On top of them:
 
-* a distributional head (QR-DQN): the network predicts N quantiles of the return of each
-  action and is trained with the quantile Huber loss; Q(s, a) is their mean;
+* a distributional head, one of two (`--head`): QR-DQN predicts N quantiles of the return of
+  each action, trained with the quantile Huber loss, Q(s, a) their mean; C51 predicts the
+  probabilities of N fixed returns from -V_MAX to V_MAX, trained by cross-entropy against the
+  target distribution projected onto those returns, Q(s, a) the expected return;
 * n-step returns: G = r_t + g r_{t+1} + ... + g^{n-1} r_{t+n-1} + g^n max_a Q_target(s_{t+n}, a);
 * a lost life ends the return for learning (no bootstrap), though the game goes on; the game
   score that is logged is the raw one, the rewards used for learning are clipped to -1, 0, +1;
@@ -46,7 +48,10 @@ LEARNING_RATE = 1e-4  # Adam
 ADAM_EPS = 0.01 / 64  # Adam's epsilon as in the QR-DQN paper: 0.01 / batch size
 GAMMA = 0.99  # discount factor
 N_STEP = 3  # steps of real reward before bootstrapping from the target network
-N_QUANTILES = 50  # quantiles of the return distribution per action
+HEAD = "qr"  # the distributional head: "qr" (QR-DQN, quantiles) or "c51" (categorical)
+N_QUANTILES = 50  # QR-DQN: quantiles of the return distribution per action
+N_ATOMS = 51  # C51: fixed returns (atoms) per action ...
+V_MAX = 10.0  # ... evenly spaced from -V_MAX to V_MAX (the clipped rewards keep returns within)
 TARGET_UPDATE = 1000  # gradient updates between copies of the online network into the target
 EPSILON_START, EPSILON_END = 1.0, 0.01  # exploration: probability of a random action ...
 EPSILON_STEPS = 250_000  # ... decayed linearly over this many environment steps
@@ -62,20 +67,23 @@ MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NA
 # Options that fix the run: read back from the checkpoint on --resume, never changed by it,
 # except those of the two groups below when given anew on the command line.
 RUN_OPTIONS = ("env", "seed", "num_envs", "buffer_size", "batch_size", "train_every", "learning_starts",
-               "learning_rate", "adam_eps", "gamma", "n_step", "n_quantiles", "target_update",
+               "learning_rate", "adam_eps", "gamma", "n_step", "head", "n_quantiles", "n_atoms", "v_max",
+               "target_update",
                "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
                "eval_games", "eval_max_steps", "log_every", "model_name")
 # Options that only decide what is logged and measured: on --resume, a value given on the
 # command line replaces the checkpoint's (learning goes on exactly as before).
 ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
-# Options that steer learning but may be given anew on --resume, to lower the learning rate of a
-# run that has stopped improving: each change is a point [step, value] of the run's schedule,
-# kept in the checkpoint and the model card, and every row of train_log.csv says the rate in use.
-SCHEDULED_OPTIONS = ("learning_rate",)
+# Options that steer learning but may be given anew on --resume, to change the learning rate or
+# the replay ratio of a run that has stopped improving: each change is a point [step, value] of
+# the option's schedule (`learning_rate_schedule`, `train_every_schedule`), kept in the checkpoint
+# and the model card, and every row of train_log.csv says the values in use.
+SCHEDULED_OPTIONS = {"learning_rate": "learning rate", "train_every": "steps per update"}
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
-                "loss", "steps_per_s", "learning_rate"]
+                "loss", "steps_per_s", "learning_rate", "train_every"]
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
 PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
+ALGORITHMS = {"qr": "QR-DQN", "c51": "C51"}  # --head: the name in model cards and on the curve
 
 
 class ReplayBuffer:
@@ -165,6 +173,20 @@ def quantile_huber_loss(predicted, target):
     return (weight * huber).mean(dim=2).sum(dim=1).mean()
 
 
+def categorical_projection(values, probabilities, v_max):
+    """Project a distribution with mass `probabilities` [B, N] on returns `values` [B, N] onto the
+    N evenly spaced atoms from -v_max to v_max (C51): each value's mass is split between its two
+    neighbouring atoms in proportion to closeness; values beyond the ends go to the end atoms."""
+    n = probabilities.shape[1]
+    position = ((values + v_max) * ((n - 1) / (2 * v_max))).clamp(0, n - 1)  # in atom units, 0..n-1
+    lower, upper = position.floor().long(), position.ceil().long()
+    upper_share = position - lower  # 0 where the value falls on an atom: all of it goes to `lower`
+    projected = torch.zeros_like(probabilities)
+    projected.scatter_add_(1, lower, probabilities * (1 - upper_share))
+    projected.scatter_add_(1, upper, probabilities * upper_share)
+    return projected
+
+
 def crossed(step, advance, every):
     """How many multiples of `every` the step counter passed in its last advance."""
     return step // every - (step - advance) // every
@@ -224,6 +246,7 @@ class Run:
         self.evaluated_dir = os.path.join(out, "evaluated")
         self.last = os.path.join(out, "last.safetensors")  # written by --export
         self.average = os.path.join(out, "average.safetensors")  # written by --average
+        self.title = "SpaceInvaders-v0, QR-DQN"  # of the curve: the environment and the algorithm
 
     def evaluated(self, step):
         """Where the network evaluated at `step` is kept."""
@@ -233,18 +256,19 @@ class Run:
         """The kept evaluated networks, oldest first (the step in their names is zero-padded)."""
         return sorted(glob.glob(os.path.join(self.evaluated_dir, "step-*.safetensors")))
 
-    def start_logs(self, step, schedule):
+    def start_logs(self, step, schedules):
         """Keep log rows up to `step` (the checkpoint's): the curve stays continuous over resumes.
 
-        Rows written before the learning-rate column existed get the rate of the schedule."""
+        Rows written before a scheduled option's column existed get the value of its schedule."""
         for path, fields in ((self.train_log, TRAIN_FIELDS), (self.eval_log, EVAL_FIELDS)):
             rows = []
             if os.path.exists(path):
                 with open(path, newline="") as f:
                     rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-            if "learning_rate" in fields:
-                for r in rows:
-                    r["learning_rate"] = r.get("learning_rate") or learning_rate_at(schedule, int(r["step"]))
+            for key in SCHEDULED_OPTIONS:
+                if key in fields:
+                    for r in rows:
+                        r[key] = r.get(key) or scheduled_value(schedules[key], int(r["step"]))
 
             def write(tmp, rows=rows, fields=fields):
                 with open(tmp, "w", newline="") as f:
@@ -259,10 +283,10 @@ class Run:
             csv.DictWriter(f, fieldnames=fields).writerow(row)
 
     def plot(self):
-        plot_curve(self.train_log, self.eval_log, self.curve)
+        plot_curve(self.train_log, self.eval_log, self.curve, self.title)
 
 
-def plot_curve(train_log, eval_log, png):
+def plot_curve(train_log, eval_log, png, title="SpaceInvaders-v0, QR-DQN"):
     """Game score against emulator frames (left) and evaluation score against training hours (right)."""
     import matplotlib
 
@@ -282,11 +306,12 @@ def plot_curve(train_log, eval_log, png):
     if train:
         by_frames.plot(column(train, "frames", 1e6), column(train, "score_mean"), color="tab:blue", alpha=0.5,
                        linewidth=1, label="training games (epsilon-greedy)")
-        for before, row in zip(train, train[1:]):  # where a resume lowered (or raised) the learning rate
-            if row.get("learning_rate") != before.get("learning_rate"):
+        for before, row in zip(train, train[1:]):  # where a resume changed the learning rate or replay ratio
+            changes = [change_label(key, row[key]) for key in SCHEDULED_OPTIONS if row.get(key) != before.get(key)]
+            if changes:
                 for ax, x_key, scale in axes:
                     ax.axvline(float(before[x_key]) / scale, color="tab:green", linestyle="--", linewidth=1)
-                by_frames.annotate(f"lr {float(row['learning_rate']):g}", (float(before["frames"]) / 1e6, 0),
+                by_frames.annotate(", ".join(changes), (float(before["frames"]) / 1e6, 0),
                                    xycoords=("data", "axes fraction"), xytext=(3, 3), textcoords="offset points",
                                    fontsize=8, color="tab:green")
     games = "/".join(sorted({r["games"] for r in evals}, key=int))  # the count may change on resume
@@ -305,28 +330,35 @@ def plot_curve(train_log, eval_log, png):
     by_frames.set_xlabel("emulator frames (millions)")
     by_frames.set_ylabel("game score (all lives)")
     by_hours.set_xlabel("training hours")
-    fig.suptitle("SpaceInvaders-v0, QR-DQN")
+    fig.suptitle(title)
     fig.tight_layout()
     bot_common.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     plt.close(fig)
 
 
-def learning_rate_at(schedule, step):
-    """The rate that was in use for the steps leading up to `step` (a change at step S applies after S)."""
-    rate = schedule[0][1]
+def change_label(key, value):
+    """How the curve names a new value of a scheduled option."""
+    return f"lr {float(value):g}" if key == "learning_rate" else f"1 update per {int(value)} steps"
+
+
+def scheduled_value(schedule, step):
+    """The value in use for the steps leading up to `step` (a change at step S applies after S)."""
+    current = schedule[0][1]
     for start, value in schedule:
         if start < step:
-            rate = value
-    return rate
+            current = value
+    return current
 
 
-def schedule_learning_rate(progress, learning_rate):
-    """A rate other than the schedule's last (given anew on --resume) becomes a new point of it."""
-    schedule = progress["learning_rate_schedule"]
-    if schedule[-1][1] != learning_rate:
-        print(f"learning rate {schedule[-1][1]:g} -> {learning_rate:g} from step {progress['step']}",
-              file=sys.stderr, flush=True)
-        schedule.append([progress["step"], learning_rate])
+def schedule_options(progress, args):
+    """A scheduled option whose value differs from its schedule's last (given anew on --resume)
+    becomes a new point of that schedule."""
+    for key, name in SCHEDULED_OPTIONS.items():
+        schedule = progress[key + "_schedule"]
+        if schedule[-1][1] != getattr(args, key):
+            print(f"{name} {schedule[-1][1]:g} -> {getattr(args, key):g} from step {progress['step']}",
+                  file=sys.stderr, flush=True)
+            schedule.append([progress["step"], getattr(args, key)])
 
 
 def save_checkpoint(run, state):
@@ -343,8 +375,10 @@ def load_checkpoint(path):
     except Exception as error:  # torch raises many kinds for a damaged file
         raise bot_common.UserError(f"--resume: {path} is not a readable checkpoint ({str(error).splitlines()[0][:80]}); "
                          "start a new run in another --out") from None
-    # checkpoints older than the learning-rate schedule ran at one rate throughout
-    state["progress"].setdefault("learning_rate_schedule", [[0, state["options"]["learning_rate"]]])
+    state["options"].setdefault("head", "qr")  # checkpoints older than the choice of head are QR-DQN
+    # checkpoints older than an option's schedule ran at one value of it throughout
+    for key in SCHEDULED_OPTIONS:
+        state["progress"].setdefault(key + "_schedule", [[0, state["options"][key]]])
     return state
 
 
@@ -353,8 +387,8 @@ class Learner:
 
     def __init__(self, n_actions, args, device):
         self.args, self.device = args, device
-        self.online = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
-        self.target = atari_model.QNetwork(n_actions, args.n_quantiles).to(device)
+        self.online = atari_model.QNetwork(n_actions, **head_shape(args)).to(device)
+        self.target = atari_model.QNetwork(n_actions, **head_shape(args)).to(device)
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()
         # the fused kernel makes one pass over the weights: 10 times faster than the default on a CPU
@@ -384,21 +418,33 @@ class Learner:
         return actions
 
     def learn(self, replay):
-        """One gradient step on the quantile Huber loss of a replayed n-step batch; return the loss.
+        """One gradient step on a replayed n-step batch; return the loss.
 
-        The target distribution of (s, a) is G + g^n Z_target(s', a*), a* = argmax_a' mean Z_target(s', a'),
-        with G the n-step return and g^n zero where the n steps reach a terminal step.
+        The target distribution of (s, a) is G + g^n Z_target(s', a*), a* = argmax_a' Q_target(s', a'),
+        with G the n-step return and g^n zero where the n steps reach a terminal step. QR-DQN fits
+        its quantiles to it with the quantile Huber loss; C51 projects it onto its atoms and
+        minimises the cross-entropy -sum_i m_i log p_i(s, a).
         """
         states, actions, returns, discounts, next_states = replay.sample(self.args.batch_size)
         to = lambda a: torch.from_numpy(a).to(self.device)
+        returns, discounts = to(returns)[:, None], to(discounts)[:, None]
         with self.autocast():
             with torch.no_grad():
-                next_quantiles = self.target(to(next_states)).float()
-                best = next_quantiles.mean(dim=2).argmax(dim=1)
-                rows = torch.arange(len(best), device=self.device)
-                target_quantiles = to(returns)[:, None] + to(discounts)[:, None] * next_quantiles[rows, best]
+                next_out = self.target(to(next_states)).float()
+                rows = torch.arange(len(next_out), device=self.device)
+                if self.online.categorical:
+                    next_probabilities = next_out.softmax(dim=2)
+                    best = (next_probabilities @ self.target.support).argmax(dim=1)
+                    target = categorical_projection(returns + discounts * self.target.support,
+                                                    next_probabilities[rows, best], self.target.v_max)
+                else:
+                    best = next_out.mean(dim=2).argmax(dim=1)
+                    target = returns + discounts * next_out[rows, best]
             predicted = self.online(to(states)).float()[rows, to(actions)]
-        loss = quantile_huber_loss(predicted, target_quantiles)
+        if self.online.categorical:
+            loss = -(target * predicted.log_softmax(dim=1)).sum(dim=1).mean()
+        else:
+            loss = quantile_huber_loss(predicted, target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
@@ -475,14 +521,15 @@ class LogWindow:
     def __init__(self, step):
         self.scores, self.losses, self.clock, self.step = [], [], time.time(), step
 
-    def row(self, progress, epsilon, hours, learning_rate):
+    def row(self, progress, epsilon, hours, args):
         """The CSV row for the window that ends now; starts the next window."""
         now = time.time()
         speed = (progress["step"] - self.step) / max(now - self.clock, 1e-9)
         row = {"step": progress["step"], "frames": progress["frames"], "hours": round(hours, 4),
-               "games": progress["games"], "epsilon": round(epsilon, 4), "learning_rate": learning_rate,
+               "games": progress["games"], "epsilon": round(epsilon, 4),
                "loss": round(float(np.mean(self.losses)), 5) if self.losses else "",
-               "steps_per_s": round(speed, 1), "score_mean": "", "score_min": "", "score_max": ""}
+               "steps_per_s": round(speed, 1), "score_mean": "", "score_min": "", "score_max": "",
+               **{key: getattr(args, key) for key in SCHEDULED_OPTIONS}}
         if self.scores:
             row.update(score_mean=round(float(np.mean(self.scores)), 1),
                        score_min=min(self.scores), score_max=max(self.scores))
@@ -520,19 +567,20 @@ def train(args):
         restore_options(args, state)
     elif os.path.exists(run.checkpoint):
         raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
+    run.title = f"{args.env}, {ALGORITHMS[args.head]}"
     rng = bot_common.seed_everything(args.seed)
     games = TrainingGames(args.env, args.num_envs)
     learner = Learner(games.n_actions, args, device)
-    progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0,
-                "best_eval": -1.0, "evals": 0, "learning_rate_schedule": [[0, args.learning_rate]]}
+    progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0, "best_eval": -1.0,
+                "evals": 0, **{key + "_schedule": [[0, getattr(args, key)]] for key in SCHEDULED_OPTIONS}}
     if state is not None:
         progress.update(state["progress"])
         learner.load_state_dict(state, progress["updates"])
         rng.bit_generator.state = state["rng_numpy"]
         random.setstate(state["rng_python"])
         torch.set_rng_state(state["rng_torch"])
-    schedule_learning_rate(progress, args.learning_rate)
-    run.start_logs(progress["step"], progress["learning_rate_schedule"])
+    schedule_options(progress, args)
+    run.start_logs(progress["step"], {key: progress[key + "_schedule"] for key in SCHEDULED_OPTIONS})
     if progress["step"] >= args.steps:
         raise bot_common.UserError(f"the run in {args.out} is already at step {progress['step']}: "
                          f"ask for more with --steps (now {args.steps})")
@@ -574,7 +622,7 @@ def train(args):
 
             # (3) logs, evaluation, checkpoints
             if crossed(progress["step"], args.num_envs, args.log_every):
-                row = window.row(progress, epsilon, stopwatch.hours(), args.learning_rate)
+                row = window.row(progress, epsilon, stopwatch.hours(), args)
                 if row["score_mean"] != "":
                     bar.set_postfix(score=row["score_mean"], refresh=False)
                 run.append(run.train_log, TRAIN_FIELDS, row)
@@ -599,14 +647,21 @@ def train(args):
     return run.model
 
 
+def head_shape(args):
+    """The QNetwork arguments of the head that --head asks for."""
+    if args.head == "c51":
+        return {"n_atoms": args.n_atoms, "v_max": args.v_max}
+    return {"n_quantiles": args.n_quantiles}
+
+
 def model_card(args, progress, hours):
     """What the JSON card beside a model says of its training."""
     return {"env": args.env, "trained_steps": progress["step"], "trained_frames": progress["frames"],
             "training_hours": round(hours, 3), "hardware": hardware(),
-            "algorithm": "QR-DQN, n-step returns, replay buffer, target network",
+            "algorithm": f"{ALGORITHMS[args.head]}, n-step returns, replay buffer, target network",
             "training_precision": "bf16 autocast" if args.bf16 else "fp32",
             "training_options": {k: getattr(args, k) for k in RUN_OPTIONS},
-            "learning_rate_schedule": progress["learning_rate_schedule"],
+            **{key + "_schedule": progress[key + "_schedule"] for key in SCHEDULED_OPTIONS},
             "training_eval": {"games": args.eval_games, "best_mean": progress["best_eval"]}}
 
 
@@ -616,8 +671,9 @@ def export_last(args):
     state = load_checkpoint(run.checkpoint)
     restore_options(args, state, renew=False)  # the card tells how the checkpoint was trained
     args.bf16 = use_bf16(args.precision, atari_model.pick_device(args.device))
-    network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // args.n_quantiles,
-                                   args.n_quantiles)
+    shape = head_shape(args)
+    outputs = shape.get("n_atoms") or shape["n_quantiles"]
+    network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // outputs, **shape)
     network.load_state_dict(state["online"])
     progress = state["progress"]
     atari_model.save_model(network, run.last, model_card(args, progress, progress["hours"]))
@@ -710,14 +766,19 @@ def parse_args(argv):
     add("--num-envs", type=pos, default=NUM_ENVS, help="games played side by side")
     add("--buffer-size", type=pos, default=BUFFER_SIZE, help="replay buffer size in transitions")
     add("--batch-size", type=pos, default=BATCH_SIZE, help="transitions per gradient update")
-    add("--train-every", type=pos, default=TRAIN_EVERY, help="environment steps per gradient update")
+    add("--train-every", type=pos, default=TRAIN_EVERY,
+        help="environment steps per gradient update (may be given anew on --resume)")
     add("--learning-starts", type=nonneg, default=LEARNING_STARTS, help="steps stored before learning")
     add("--learning-rate", type=posf, default=LEARNING_RATE,
         help="Adam's learning rate (may be given anew on --resume)")
     add("--adam-eps", type=posf, default=ADAM_EPS, help="Adam's epsilon")
     add("--gamma", type=prob, default=GAMMA, help="discount factor")
     add("--n-step", type=pos, default=N_STEP, help="steps of reward before bootstrapping")
-    add("--n-quantiles", type=pos, default=N_QUANTILES, help="quantiles per action")
+    add("--head", choices=sorted(ALGORITHMS), default=HEAD,
+        help="distributional head: qr (QR-DQN, quantiles) or c51 (categorical)")
+    add("--n-quantiles", type=pos, default=N_QUANTILES, help="quantiles per action (qr)")
+    add("--n-atoms", type=pos, default=N_ATOMS, help="atoms per action (c51), at least 2")
+    add("--v-max", type=posf, default=V_MAX, help="the atoms span -V_MAX to V_MAX (c51)")
     add("--target-update", type=pos, default=TARGET_UPDATE, help="gradient updates between target copies")
     add("--epsilon-start", type=prob, default=EPSILON_START, help="initial exploration probability")
     add("--epsilon-end", type=prob, default=EPSILON_END, help="final exploration probability")
@@ -731,8 +792,10 @@ def parse_args(argv):
     # argparse leaves an attribute that the namespace already has alone unless the option is
     # given, so a placeholder tells the adjustable options given on the command line apart
     unset = object()
-    renewable = ADJUSTABLE_OPTIONS + SCHEDULED_OPTIONS
+    renewable = ADJUSTABLE_OPTIONS + tuple(SCHEDULED_OPTIONS)
     args = parser.parse_args(argv, argparse.Namespace(**{key: unset for key in renewable}))
+    if args.n_atoms < 2:
+        parser.error(f"argument --n-atoms: must be at least 2, got {args.n_atoms}")
     args.explicit = set()
     for key in renewable:
         if getattr(args, key) is unset:

@@ -194,13 +194,13 @@ positive_float = _number(float, "a number", lambda v: 0 < v < float("inf"), "mus
 probability = _number(float, "a number", lambda v: 0.0 <= v <= 1.0, "must be between 0 and 1")
 
 
-def make_parser(description, episodes):
+def make_parser(description, episodes, seed=0):
     """A parser with the options every bot has: --episodes and --seed."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--episodes", type=positive_int, default=episodes,
                         help=f"number of episodes (games) to play (default {episodes})")
-    parser.add_argument("--seed", type=seed_int, default=0,
-                        help="seed for random, numpy, torch and the environment (default 0)")
+    parser.add_argument("--seed", type=seed_int, default=seed,
+                        help=f"seed for random, numpy, torch and the environment (default {seed})")
     return parser
 
 

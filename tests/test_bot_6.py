@@ -102,13 +102,16 @@ def bad_models(tmp_path):
     tensors["head.weight"] = torch.zeros(7, 512)
     save_file(tensors, str(tmp_path / "shapes.safetensors"),
               metadata={"format": atari_model.FORMAT, "network": '{"n_actions": 6, "n_quantiles": 3}'})
+    save_file(tensors, str(tmp_path / "undescribed.safetensors"),  # neither quantiles nor atoms
+              metadata={"format": atari_model.FORMAT, "network": '{"n_actions": 6}'})
     return marker
 
 
 @pytest.mark.parametrize("name,message", [
     ("missing", "not found"), ("truncated", "not a readable safetensors model"),
     ("random", "not a readable safetensors model"), ("pickled", "not a readable safetensors model"),
-    ("foreign", "not a spaceinvaders-qrdqn-v1 model"), ("shapes", "do not match the network")])
+    ("foreign", f"not a {atari_model.FORMAT} model"), ("shapes", "do not match the network"),
+    ("undescribed", "no valid network description")])
 def test_bad_model_files(run, tmp_path, name, message):
     marker = bad_models(tmp_path)
     path = tmp_path / f"{name}.safetensors"
@@ -163,17 +166,21 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     again = run("bot_6_train.py", "--out", out, *TINY)  # a second start without --resume is refused
     assert again.returncode == 1 and "--resume" in again.stderr.strip().splitlines()[-1]
 
-    # the resumed run goes on at a lower learning rate, and says so
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--learning-rate", 5e-5)
+    # the resumed run goes on at a lower learning rate and a higher replay ratio, and says so
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--learning-rate", 5e-5,
+                  "--train-every", 8)
     assert resumed.returncode == 0, resumed.stderr
     assert f"learning rate 0.0001 -> 5e-05 from step {stopped}" in resumed.stderr
+    assert f"steps per update 16 -> 8 from step {stopped}" in resumed.stderr
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["progress"]["step"] == 3200 and state["progress"]["starts"] == 2
     assert state["progress"]["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
     assert state["options"]["learning_rate"] == 5e-5 and state["optimizer"]["param_groups"][0]["lr"] == 5e-5
+    assert state["progress"]["train_every_schedule"] == [[0, 16], [stopped, 8]] and state["options"]["train_every"] == 8
     rows = read_rows(out / "train_log.csv")
     assert [int(r["step"]) for r in rows] == list(range(400, 3201, 400))  # one continuous log across the resume
     assert [float(r["learning_rate"]) for r in rows] == [1e-4 if int(r["step"]) <= stopped else 5e-5 for r in rows]
+    assert [int(r["train_every"]) for r in rows] == [16 if int(r["step"]) <= stopped else 8 for r in rows]
     assert (out / "learning_curve.png").stat().st_size > 0
 
     model = out / "SpaceInvaders-v0.safetensors"
@@ -182,6 +189,7 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     assert round(card["training_eval"]["best_mean"], 1) == card["evaluation"]["mean"]  # it is the best
     if card["trained_steps"] > stopped:
         assert card["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
+        assert card["train_every_schedule"] == [[0, 16], [stopped, 8]]
     evaluated = sorted(os.listdir(out / "evaluated"))  # every evaluation's network is kept
     assert evaluated == ["step-000001600.json", "step-000001600.safetensors",
                          "step-000003200.json", "step-000003200.safetensors"]
@@ -238,29 +246,33 @@ def test_resume_keeps_the_run_options():
 
     saved = vars(bot_6_train.parse_args(["--eval-games", "8", "--learning-rate", "0.001", "--gamma", "0.9"])).copy()
     state = {"options": {k: saved[k] for k in bot_6_train.RUN_OPTIONS}}
-    args = bot_6_train.parse_args(["--eval-games", "32", "--learning-rate", "0.5", "--train-every", "4"])
-    assert args.explicit == {"eval_games", "learning_rate"}
+    args = bot_6_train.parse_args(["--eval-games", "32", "--learning-rate", "0.5", "--train-every", "4",
+                                   "--batch-size", "7"])
+    assert args.explicit == {"eval_games", "learning_rate", "train_every"}
     bot_6_train.restore_options(args, state)
-    assert (args.eval_games, args.learning_rate, args.train_every) == (32, 0.5, bot_6_train.TRAIN_EVERY)
+    assert (args.eval_games, args.learning_rate, args.train_every) == (32, 0.5, 4)
+    assert args.batch_size == bot_6_train.BATCH_SIZE  # a run option: the checkpoint's, whatever is given
     args = bot_6_train.parse_args([])  # not given: the checkpoint's value, not the default
     bot_6_train.restore_options(args, state)
     assert (args.eval_games, args.learning_rate, args.gamma) == (8, 0.001, 0.9)
     assert args.eval_every == bot_6_train.EVAL_EVERY
 
 
-def test_old_log_rows_get_the_scheduled_learning_rate(tmp_path):
-    """A train_log.csv written before the learning-rate column gets it filled in from the schedule."""
+def test_old_log_rows_get_the_scheduled_values(tmp_path):
+    """A train_log.csv written before the scheduled options' columns gets them filled in from the schedules."""
     import bot_6_train
 
-    old_fields = [f for f in bot_6_train.TRAIN_FIELDS if f != "learning_rate"]
+    old_fields = [f for f in bot_6_train.TRAIN_FIELDS if f not in ("learning_rate", "train_every")]
     with open(tmp_path / "train_log.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=old_fields)
         writer.writeheader()
         writer.writerows({**dict.fromkeys(old_fields, ""), "step": step} for step in (100, 200, 300, 400))
-    bot_6_train.Run(str(tmp_path), "m").start_logs(300, [[0, 1e-4], [200, 2e-5]])
+    schedules = {"learning_rate": [[0, 1e-4], [200, 2e-5]], "train_every": [[0, 16], [100, 8]]}
+    bot_6_train.Run(str(tmp_path), "m").start_logs(300, schedules)
     rows = read_rows(tmp_path / "train_log.csv")
-    assert [(r["step"], float(r["learning_rate"])) for r in rows] == [("100", 1e-4), ("200", 1e-4), ("300", 2e-5)]
-    assert bot_6_train.learning_rate_at([[0, 1e-4], [200, 2e-5], [500, 1e-5]], 501) == 1e-5
+    assert [(r["step"], float(r["learning_rate"]), int(r["train_every"])) for r in rows] == [
+        ("100", 1e-4, 16), ("200", 1e-4, 8), ("300", 2e-5, 8)]
+    assert bot_6_train.scheduled_value([[0, 1e-4], [200, 2e-5], [500, 1e-5]], 501) == 1e-5
 
 
 def test_resume_without_checkpoint(run, tmp_path):
@@ -292,3 +304,106 @@ def test_cuda_without_gpu(run):
         assert result.returncode == 1 and "Traceback" not in result.stderr
         assert result.stderr.strip().splitlines()[-1] == \
             "error: --device cuda was asked for, but torch sees no CUDA GPU"
+
+
+RANKED = re.compile(r"^ *(\d+)\. +(\d+\.\d) ± +\d+\.\d  \(std \d+\.\d, min \d+, max \d+\)  (\S+)$")
+
+
+def test_compare_ranks_the_candidates(run, tmp_path):
+    """bot_6_compare plays every model on the same games and ranks them by mean score."""
+    copy, untrained = tmp_path / "copy.safetensors", tmp_path / "untrained.safetensors"
+    atari_model.copy_model(SHIPPED, str(copy))
+    torch.manual_seed(0)
+    atari_model.save_model(atari_model.QNetwork(6, 50), str(untrained), {"env": "SpaceInvaders-v0"})
+    result = run("bot_6_compare.py", untrained, SHIPPED, copy, "--episodes", 2, "--max-steps", 400,
+                 "--epsilon", 0, "--threads", 1)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert len(lines) == 7 and lines[3].startswith("Ranking, 2 games each on seed 1000")
+    ranking = [RANKED.match(line).groups() for line in lines[4:]]
+    assert [int(place) for place, _, _ in ranking] == [1, 2, 3]
+    means = {model: float(mean) for _, mean, model in ranking}
+    assert list(means.values()) == sorted(means.values(), reverse=True)
+    assert means[SHIPPED] == means[str(copy)]  # the same network on the same seeds: the same games
+    assert means[SHIPPED] > means[str(untrained)]  # a trained network beats an untrained one
+    assert [line.split()[-1] for line in lines[:3]] == [str(untrained), SHIPPED, str(copy)]  # in the order given
+
+
+def test_compare_checks_every_file_first(run, tmp_path):
+    broken = tmp_path / "broken.safetensors"
+    broken.write_bytes(b"not a model")
+    result = run("bot_6_compare.py", SHIPPED, broken, "--episodes", 1, "--threads", 1)
+    assert result.returncode == 1 and result.stdout == ""  # no game played before the error
+    assert result.stderr.strip().splitlines() == [result.stderr.strip()] and "broken.safetensors" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_categorical_projection():
+    """C51's projection keeps all the mass, and the mean of returns within the atoms' span."""
+    import bot_6_train
+
+    support = torch.linspace(-10, 10, 51)
+    rng = torch.Generator().manual_seed(0)
+    values = torch.rand(5, 51, generator=rng) * 18 - 9  # within [-9, 9]: between atoms, mostly
+    values[0, :3] = torch.tensor([-10.0, 0.0, 10.0])  # on atoms exactly
+    probabilities = torch.rand(5, 51, generator=rng).softmax(dim=1)
+    projected = bot_6_train.categorical_projection(values, probabilities, 10.0)
+    assert (projected >= 0).all() and torch.allclose(projected.sum(dim=1), torch.ones(5))
+    assert torch.allclose(projected @ support, (probabilities * values).sum(dim=1), atol=1e-5)
+    # atoms -1, 0, 1: 0.4 is split 0.6/0.4 between 0 and 1; 25 and -30 go to the end atoms
+    three = bot_6_train.categorical_projection(torch.tensor([[0.4, 25.0, -30.0]]), torch.tensor([[0.5, 0.3, 0.2]]), 1.0)
+    assert torch.allclose(three, torch.tensor([[0.2, 0.3, 0.2 + 0.3]]))
+
+
+def test_categorical_network_saves_and_loads(tmp_path):
+    torch.manual_seed(0)
+    network = atari_model.QNetwork(6, n_atoms=11, v_max=5.0)
+    frames = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+    q = network.q_values(frames)
+    assert q.shape == (3, 6) and (q.abs() <= 5.0).all()  # expected returns lie within the atoms
+    path = str(tmp_path / "c51.safetensors")
+    atari_model.save_model(network, path, {"env": "SpaceInvaders-v0"})
+    loaded = atari_model.load_model(path)
+    assert loaded.config() == {"n_actions": 6, "n_atoms": 11, "v_max": 5.0} == atari_model.read_card(path)["network"]
+    assert torch.equal(loaded.q_values(frames), q)
+    with pytest.raises(ValueError):
+        atari_model.QNetwork(6, n_quantiles=5, n_atoms=11)
+
+
+def test_first_format_models_still_load(tmp_path):
+    """Files written before categorical heads existed (format v1, quantile heads) load as before."""
+    network = atari_model.QNetwork(6, 5)
+    path = str(tmp_path / "v1.safetensors")
+    tensors = {k: v.contiguous() for k, v in network.state_dict().items()}
+    save_file(tensors, path,
+              metadata={"format": "spaceinvaders-qrdqn-v1", "network": '{"n_actions": 6, "n_quantiles": 5}'})
+    assert atari_model.load_model(path).config() == {"n_actions": 6, "n_quantiles": 5}
+
+
+def test_train_c51_resume_and_play(run, tmp_path):
+    """--head c51 trains a categorical network; the head is a run option, kept on --resume."""
+    import bot_6_train
+
+    out = tmp_path / "c51"
+    short = [*map(str, TINY)]
+    short[short.index("--steps") + 1] = "1600"
+    first = run("bot_6_train.py", "--out", out, *short, "--head", "c51", "--n-atoms", 21, "--v-max", 5)
+    assert first.returncode == 0, first.stderr
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--head", "qr")
+    assert resumed.returncode == 0, resumed.stderr
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["options"]["head"] == "c51" and state["progress"]["step"] == 2400 and state["progress"]["updates"] > 0
+    assert state["online"]["head.weight"].shape == (6 * 21, 512)
+    losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
+    assert losses and all(0 < loss < np.log(21) + 1 for loss in losses)  # a cross-entropy over 21 atoms
+    model = out / "SpaceInvaders-v0.safetensors"
+    card = atari_model.read_card(str(model))
+    assert card["algorithm"].startswith("C51") and card["network"] == {"n_actions": 6, "n_atoms": 21, "v_max": 5.0}
+    play_lines(run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100), 1)
+    exported = run("bot_6_train.py", "--out", out, "--export")
+    assert exported.returncode == 0, exported.stderr
+    assert atari_model.load_model(str(out / "last.safetensors")).config()["n_atoms"] == 21
+    old = {"format": "bot_6_train-checkpoint-v1", "options": {"learning_rate": 1e-4, "train_every": 16},
+           "progress": {}}  # a checkpoint from before the choice of head
+    torch.save(old, tmp_path / "old.pt")
+    assert bot_6_train.load_checkpoint(str(tmp_path / "old.pt"))["options"]["head"] == "qr"

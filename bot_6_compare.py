@@ -1,0 +1,76 @@
+"""Bot 6, choosing a network: play several candidate models on the same games and rank them by mean score.
+
+The evaluations during training are short (16 games, a standard error near 60), so the network
+they call best is an optimistic pick. This plays every candidate on the same seeded games, more
+of them and on seeds the run's evaluations never use (they use 10,000 and up), and ranks them:
+
+    python bot_6_compare.py models/evaluated/step-*.safetensors models/last.safetensors --episodes 32
+"""
+
+import time
+
+import numpy as np
+import torch
+
+import atari_model
+import bot_6_dqn
+import bot_common
+
+NUM_EPISODES = 32  # games per candidate: a 32-game mean has a standard error near 50, enough to drop the weak
+SEED = 1000  # outside the seeds of the training run's own evaluations (10,000 and up)
+
+
+def summarize(path, scores):
+    """Mean, standard deviation, standard error of the mean, min and max of one candidate's games."""
+    std = float(np.std(scores))
+    return {"model": path, "games": len(scores), "mean": float(np.mean(scores)), "std": std,
+            "se": std / max(len(scores) - 1, 1) ** 0.5, "min": min(scores), "max": max(scores)}
+
+
+def result_line(result):
+    return (f"{result['mean']:7.1f} ± {result['se']:5.1f}  (std {result['std']:.1f}, min {result['min']:.0f}, "
+            f"max {result['max']:.0f})  {result['model']}")
+
+
+def compare(paths, episodes, seed, env_id=bot_6_dqn.ENV_ID, epsilon=bot_6_dqn.EVAL_EPSILON, device="cpu",
+            max_steps=None, on_result=None):
+    """Play `episodes` games of every model in `paths`, each on the same seeds; return their
+    summaries, best mean first. Every file is loaded (and checked) before any game is played."""
+    networks = [atari_model.load_model(path, device) for path in paths]
+    results = []
+    for path, network in zip(paths, networks):
+        scores, _ = bot_6_dqn.play(network, episodes, seed, env_id, epsilon, device, max_steps)
+        results.append(summarize(path, scores))
+        if on_result:
+            on_result(results[-1])
+    return sorted(results, key=lambda r: r["mean"], reverse=True)
+
+
+def parse_args(argv):
+    parser = bot_common.make_parser(__doc__.splitlines()[0], NUM_EPISODES, seed=SEED)
+    parser.add_argument("models", nargs="+", metavar="MODEL", help="safetensors models to compare")
+    bot_6_dqn.add_play_options(parser)
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    bot_common.seed_everything(args.seed)
+    torch.set_num_threads(args.threads)
+    start = time.perf_counter()
+    try:
+        device = atari_model.pick_device(args.device)
+        bot_common.check_env_id(args.env)
+        ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
+                          on_result=lambda result: print(result_line(result), flush=True))
+    except bot_common.UserError as error:
+        bot_common.fail(str(error))
+    print(f"Ranking, {args.episodes} games each on seed {args.seed} (mean ± standard error), "
+          f"{time.perf_counter() - start:.0f} s:")
+    for place, result in enumerate(ranking, 1):
+        print(f"{place:3d}. {result_line(result)}")
+    return ranking
+
+
+if __name__ == "__main__":
+    main()
