@@ -9,9 +9,6 @@ of them and on seeds the run's evaluations never use (they use 10,000 and up), a
 
 import time
 
-import numpy as np
-import torch
-
 import atari_model
 import bot_6_dqn
 import bot_common
@@ -22,9 +19,9 @@ SEED = 1000  # outside the seeds of the training run's own evaluations (10,000 a
 
 def summarize(path, scores):
     """Mean, standard deviation, standard error of the mean, min and max of one candidate's games."""
-    std = float(np.std(scores))
-    return {"model": path, "games": len(scores), "mean": float(np.mean(scores)), "std": std,
-            "se": std / max(len(scores) - 1, 1) ** 0.5, "min": min(scores), "max": max(scores)}
+    summary = bot_6_dqn.score_summary(scores)
+    # np.std divides by n: over n - 1 it gives the standard error of the mean
+    return {"model": path, "games": len(scores), **summary, "se": summary["std"] / max(len(scores) - 1, 1) ** 0.5}
 
 
 def result_line(result):
@@ -55,12 +52,9 @@ def parse_args(argv):
 
 def main(argv=None):
     args = parse_args(argv)
-    bot_common.seed_everything(args.seed)
-    torch.set_num_threads(args.threads)
     start = time.perf_counter()
     try:
-        device = atari_model.pick_device(args.device)
-        bot_common.check_env_id(args.env)
+        device = bot_6_dqn.prepare_play(args)
         ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
                           on_result=lambda result: print(result_line(result), flush=True))
     except bot_common.UserError as error:

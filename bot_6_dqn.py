@@ -105,6 +105,11 @@ def write_video(path, rgb_frames):
     bot_common.atomic_write(path, write)
 
 
+def score_summary(scores):
+    """Mean, standard deviation (over games), min and max of a list of game scores."""
+    return {"mean": float(np.mean(scores)), "std": float(np.std(scores)), "min": min(scores), "max": max(scores)}
+
+
 def add_play_options(parser):
     """How the games are played: options shared with bot_6_compare.py."""
     parser.add_argument("--env", default=ENV_ID, help="Atari environment id (default %(default)s)")
@@ -117,6 +122,16 @@ def add_play_options(parser):
     parser.add_argument("--threads", type=bot_common.positive_int, default=os.cpu_count() or 1,
                         help="CPU threads for the network (default: the number of cores, %(default)s); "
                              "use 1 while another program keeps the cores busy")
+
+
+def prepare_play(args):
+    """Seeding, threads, the device and the environment id of the play options; returns the device.
+    Raises UserError for an unknown environment or a missing GPU."""
+    bot_common.seed_everything(args.seed)
+    torch.set_num_threads(args.threads)
+    device = atari_model.pick_device(args.device)
+    bot_common.check_env_id(args.env)
+    return device
 
 
 def parse_args(argv):
@@ -135,12 +150,9 @@ def parse_args(argv):
 
 def main(argv=None):
     args = parse_args(argv)
-    bot_common.seed_everything(args.seed)
-    torch.set_num_threads(args.threads)
     try:
-        device = atari_model.pick_device(args.device)
+        device = prepare_play(args)
         network = atari_model.load_model(args.model, device)
-        bot_common.check_env_id(args.env)
         start = time.perf_counter()
         scores, frames = play(network, args.episodes, args.seed, args.env, args.epsilon, device,
                               args.max_steps, args.record,
@@ -152,9 +164,9 @@ def main(argv=None):
     print("Played %d frames in %.1f s: %.0f frames/s" % (frames, seconds, frames / seconds))
     if args.save_score:
         card = atari_model.read_card(args.model)
-        card["score"] = {"env": args.env, "games": args.episodes, "seed": args.seed,
-                         "epsilon": args.epsilon, "mean": round(float(np.mean(scores)), 2),
-                         "std": round(float(np.std(scores)), 2), "min": min(scores), "max": max(scores)}
+        summary = score_summary(scores)
+        card["score"] = {"env": args.env, "games": args.episodes, "seed": args.seed, "epsilon": args.epsilon,
+                         **summary, "mean": round(summary["mean"], 2), "std": round(summary["std"], 2)}
         atari_model.write_card(args.model, card)
     return scores
 

@@ -246,7 +246,6 @@ class Run:
         self.evaluated_dir = os.path.join(out, "evaluated")
         self.last = os.path.join(out, "last.safetensors")  # written by --export
         self.average = os.path.join(out, "average.safetensors")  # written by --average
-        self.title = "SpaceInvaders-v0, QR-DQN"  # of the curve: the environment and the algorithm
 
     def evaluated(self, step):
         """Where the network evaluated at `step` is kept."""
@@ -282,11 +281,11 @@ class Run:
         with open(path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=fields).writerow(row)
 
-    def plot(self):
-        plot_curve(self.train_log, self.eval_log, self.curve, self.title)
+    def plot(self, args):
+        plot_curve(self.train_log, self.eval_log, self.curve, title=f"{args.env}, {ALGORITHMS[args.head]}")
 
 
-def plot_curve(train_log, eval_log, png, title="SpaceInvaders-v0, QR-DQN"):
+def plot_curve(train_log, eval_log, png, title):
     """Game score against emulator frames (left) and evaluation score against training hours (right)."""
     import matplotlib
 
@@ -567,7 +566,6 @@ def train(args):
         restore_options(args, state)
     elif os.path.exists(run.checkpoint):
         raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
-    run.title = f"{args.env}, {ALGORITHMS[args.head]}"
     rng = bot_common.seed_everything(args.seed)
     games = TrainingGames(args.env, args.num_envs)
     learner = Learner(games.n_actions, args, device)
@@ -637,7 +635,7 @@ def train(args):
         games.close()
         if progress["step"] > start_step:
             checkpoint()
-            run.plot()
+            run.plot(args)
         for s, h in previous_handlers.items():
             signal.signal(s, h)
     if stopping:
@@ -714,11 +712,12 @@ def evaluate(online, args, progress, run, stopwatch, device):
                                device=device, max_steps=args.eval_max_steps)
     online.train()
     progress["evals"] += 1
-    mean, hours = float(np.mean(scores)), stopwatch.hours()
+    summary, hours = bot_6_dqn.score_summary(scores), stopwatch.hours()
+    mean = summary["mean"]
     run.append(run.eval_log, EVAL_FIELDS, {
         "step": progress["step"], "frames": progress["frames"], "hours": round(hours, 4),
-        "games": len(scores), "score_mean": round(mean, 1), "score_std": round(float(np.std(scores)), 1),
-        "score_min": min(scores), "score_max": max(scores)})
+        "games": len(scores), "score_mean": round(mean, 1), "score_std": round(summary["std"], 1),
+        "score_min": summary["min"], "score_max": summary["max"]})
     is_best = mean > progress["best_eval"] or not os.path.exists(run.model)
     progress["best_eval"] = max(mean, progress["best_eval"])  # before the card, which reports it
     print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
@@ -730,7 +729,7 @@ def evaluate(online, args, progress, run, stopwatch, device):
     atari_model.save_model(online, kept, card)
     if is_best:
         atari_model.copy_model(kept, run.model)
-    run.plot()
+    run.plot(args)
 
 
 def tqdm_bar(args, initial):
