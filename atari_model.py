@@ -120,16 +120,21 @@ class QNetwork(nn.Module):
 
     def config(self):
         """What rebuilds the network: QNetwork(**config())."""
-        if self.categorical:
-            return {"n_actions": self.n_actions, "n_atoms": self.n_atoms, "v_max": self.v_max}
-        return {"n_actions": self.n_actions, "n_quantiles": self.n_quantiles}
+        head = "c51" if self.categorical else "qr"
+        return {"n_actions": self.n_actions, **head_arguments(head, self.n_quantiles, self.n_atoms, self.v_max)}
+
+
+def head_arguments(head, n_quantiles=None, n_atoms=None, v_max=None):
+    """QNetwork's arguments for a head: n_quantiles for "qr" (QR-DQN), n_atoms and v_max for "c51"."""
+    if head == "c51":
+        return {"n_atoms": int(n_atoms), "v_max": float(v_max)}
+    return {"n_quantiles": int(n_quantiles)}
 
 
 def network_shape(config):
-    """The head's part of a network description (n_quantiles, or n_atoms and v_max), checked."""
-    if "n_atoms" in config:
-        return {"n_atoms": int(config["n_atoms"]), "v_max": float(config["v_max"])}
-    return {"n_quantiles": int(config["n_quantiles"])}
+    """The head's part of a network description read from a file (a QNetwork.config())."""
+    return head_arguments("c51" if "n_atoms" in config else "qr", config.get("n_quantiles"),
+                          config.get("n_atoms"), config.get("v_max"))
 
 
 def parameter_count(module):

@@ -173,6 +173,28 @@ def quantile_huber_loss(predicted, target):
     return (weight * huber).mean(dim=2).sum(dim=1).mean()
 
 
+def quantile_target(target_net, next_out, returns, discounts):
+    """QR-DQN's target samples [B, N]: G + g^n times the quantiles of a* = argmax_a' mean Z(s', a')."""
+    rows = torch.arange(len(next_out), device=next_out.device)
+    best = next_out.mean(dim=2).argmax(dim=1)
+    return returns + discounts * next_out[rows, best]
+
+
+def categorical_target(target_net, next_out, returns, discounts):
+    """C51's target probabilities [B, N]: the distribution of a* = argmax_a' E Z(s', a'), its
+    atoms moved to G + g^n z_i, projected back onto the atoms."""
+    rows = torch.arange(len(next_out), device=next_out.device)
+    next_probabilities = next_out.softmax(dim=2)
+    best = (next_probabilities @ target_net.support).argmax(dim=1)
+    return categorical_projection(returns + discounts * target_net.support,
+                                  next_probabilities[rows, best], target_net.v_max)
+
+
+def categorical_loss(predicted, target):
+    """C51 loss: the cross-entropy -sum_i m_i log p_i between target m and predicted logits [B, N]."""
+    return -(target * predicted.log_softmax(dim=1)).sum(dim=1).mean()
+
+
 def categorical_projection(values, probabilities, v_max):
     """Project a distribution with mass `probabilities` [B, N] on returns `values` [B, N] onto the
     N evenly spaced atoms from -v_max to v_max (C51): each value's mass is split between its two
@@ -185,6 +207,10 @@ def categorical_projection(values, probabilities, v_max):
     projected.scatter_add_(1, lower, probabilities * (1 - upper_share))
     projected.scatter_add_(1, upper, probabilities * upper_share)
     return projected
+
+
+# --head: how each head turns the target network's output into its target, and its loss
+HEAD_RULES = {"qr": (quantile_target, quantile_huber_loss), "c51": (categorical_target, categorical_loss)}
 
 
 def crossed(step, advance, every):
@@ -310,9 +336,10 @@ def plot_curve(train_log, eval_log, png, title):
             if changes:
                 for ax, x_key, scale in axes:
                     ax.axvline(float(before[x_key]) / scale, color="tab:green", linestyle="--", linewidth=1)
+                # written upwards along the line, so that changes close together stay legible
                 by_frames.annotate(", ".join(changes), (float(before["frames"]) / 1e6, 0),
-                                   xycoords=("data", "axes fraction"), xytext=(3, 3), textcoords="offset points",
-                                   fontsize=8, color="tab:green")
+                                   xycoords=("data", "axes fraction"), xytext=(2, 3), textcoords="offset points",
+                                   rotation=90, ha="left", va="bottom", fontsize=8, color="tab:green")
     games = "/".join(sorted({r["games"] for r in evals}, key=int))  # the count may change on resume
     for ax, x_key, scale in axes:
         if evals:
@@ -386,8 +413,8 @@ class Learner:
 
     def __init__(self, n_actions, args, device):
         self.args, self.device = args, device
-        self.online = atari_model.QNetwork(n_actions, **head_shape(args)).to(device)
-        self.target = atari_model.QNetwork(n_actions, **head_shape(args)).to(device)
+        self.online = atari_model.QNetwork(n_actions, **head_arguments(args)).to(device)
+        self.target = atari_model.QNetwork(n_actions, **head_arguments(args)).to(device)
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()
         # the fused kernel makes one pass over the weights: 10 times faster than the default on a CPU
@@ -427,23 +454,12 @@ class Learner:
         states, actions, returns, discounts, next_states = replay.sample(self.args.batch_size)
         to = lambda a: torch.from_numpy(a).to(self.device)
         returns, discounts = to(returns)[:, None], to(discounts)[:, None]
+        target_rule, loss_rule = HEAD_RULES[self.args.head]
         with self.autocast():
             with torch.no_grad():
-                next_out = self.target(to(next_states)).float()
-                rows = torch.arange(len(next_out), device=self.device)
-                if self.online.categorical:
-                    next_probabilities = next_out.softmax(dim=2)
-                    best = (next_probabilities @ self.target.support).argmax(dim=1)
-                    target = categorical_projection(returns + discounts * self.target.support,
-                                                    next_probabilities[rows, best], self.target.v_max)
-                else:
-                    best = next_out.mean(dim=2).argmax(dim=1)
-                    target = returns + discounts * next_out[rows, best]
-            predicted = self.online(to(states)).float()[rows, to(actions)]
-        if self.online.categorical:
-            loss = -(target * predicted.log_softmax(dim=1)).sum(dim=1).mean()
-        else:
-            loss = quantile_huber_loss(predicted, target)
+                target = target_rule(self.target, self.target(to(next_states)).float(), returns, discounts)
+            predicted = self.online(to(states)).float()[torch.arange(len(target), device=self.device), to(actions)]
+        loss = loss_rule(predicted, target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
@@ -645,11 +661,9 @@ def train(args):
     return run.model
 
 
-def head_shape(args):
-    """The QNetwork arguments of the head that --head asks for."""
-    if args.head == "c51":
-        return {"n_atoms": args.n_atoms, "v_max": args.v_max}
-    return {"n_quantiles": args.n_quantiles}
+def head_arguments(args):
+    """QNetwork's head arguments for the options --head, --n-quantiles, --n-atoms and --v-max."""
+    return atari_model.head_arguments(args.head, args.n_quantiles, args.n_atoms, args.v_max)
 
 
 def model_card(args, progress, hours):
@@ -669,7 +683,7 @@ def export_last(args):
     state = load_checkpoint(run.checkpoint)
     restore_options(args, state, renew=False)  # the card tells how the checkpoint was trained
     args.bf16 = use_bf16(args.precision, atari_model.pick_device(args.device))
-    shape = head_shape(args)
+    shape = head_arguments(args)
     outputs = shape.get("n_atoms") or shape["n_quantiles"]
     network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // outputs, **shape)
     network.load_state_dict(state["online"])

@@ -355,6 +355,28 @@ def test_categorical_projection():
     assert torch.allclose(three, torch.tensor([[0.2, 0.3, 0.2 + 0.3]]))
 
 
+def test_head_targets_follow_the_greedy_next_action():
+    """Both heads bootstrap from the next action with the highest expected return, discounted."""
+    import bot_6_train
+
+    returns, discounts = torch.tensor([[1.0], [2.0]]), torch.tensor([[0.5], [0.0]])  # the second ends
+    quantiles = torch.tensor([[[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]],  # action 1 has the higher mean
+                              [[9.0, 9.0, 9.0], [0.0, 0.0, 0.0]]])
+    target = bot_6_train.quantile_target(None, quantiles, returns, discounts)
+    assert torch.equal(target, torch.tensor([[2.5, 3.0, 3.5], [2.0, 2.0, 2.0]]))
+
+    network = atari_model.QNetwork(2, n_atoms=3, v_max=1.0)  # atoms -1, 0, +1
+    logits = torch.tensor([[[-50.0, -50.0, 50.0], [50.0, -50.0, -50.0]],  # action 0 returns +1, action 1 -1
+                           [[50.0, -50.0, -50.0], [-50.0, 50.0, -50.0]]])  # action 1 returns 0
+    returns, discounts = torch.tensor([[0.5], [0.4]]), torch.tensor([[0.5], [0.0]])
+    target = bot_6_train.categorical_target(network, logits, returns, discounts)
+    # 0.5 + 0.5 * (+1) = 1 falls on the top atom; the ended game's 0.4 is split 0.6 / 0.4 between 0 and +1
+    assert torch.allclose(target, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.6, 0.4]]))
+    predicted = torch.randn(2, 3)
+    assert torch.allclose(bot_6_train.categorical_loss(predicted, target),
+                          torch.nn.functional.cross_entropy(predicted, target))
+
+
 def test_categorical_network_saves_and_loads(tmp_path):
     torch.manual_seed(0)
     network = atari_model.QNetwork(6, n_atoms=11, v_max=5.0)
