@@ -413,8 +413,9 @@ class Learner:
 
     def __init__(self, n_actions, args, device):
         self.args, self.device = args, device
-        self.online = atari_model.QNetwork(n_actions, **head_arguments(args)).to(device)
-        self.target = atari_model.QNetwork(n_actions, **head_arguments(args)).to(device)
+        shape = head_arguments(args)
+        self.online = atari_model.QNetwork(n_actions, **shape).to(device)
+        self.target = atari_model.QNetwork(n_actions, **shape).to(device)
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()
         # the fused kernel makes one pass over the weights: 10 times faster than the default on a CPU
@@ -790,7 +791,7 @@ def parse_args(argv):
     add("--head", choices=sorted(ALGORITHMS), default=HEAD,
         help="distributional head: qr (QR-DQN, quantiles) or c51 (categorical)")
     add("--n-quantiles", type=pos, default=N_QUANTILES, help="quantiles per action (qr)")
-    add("--n-atoms", type=pos, default=N_ATOMS, help="atoms per action (c51), at least 2")
+    add("--n-atoms", type=bot_common.at_least_two_int, default=N_ATOMS, help="atoms per action (c51), at least 2")
     add("--v-max", type=posf, default=V_MAX, help="the atoms span -V_MAX to V_MAX (c51)")
     add("--target-update", type=pos, default=TARGET_UPDATE, help="gradient updates between target copies")
     add("--epsilon-start", type=prob, default=EPSILON_START, help="initial exploration probability")
@@ -807,8 +808,6 @@ def parse_args(argv):
     unset = object()
     renewable = ADJUSTABLE_OPTIONS + tuple(SCHEDULED_OPTIONS)
     args = parser.parse_args(argv, argparse.Namespace(**{key: unset for key in renewable}))
-    if args.n_atoms < 2:
-        parser.error(f"argument --n-atoms: must be at least 2, got {args.n_atoms}")
     args.explicit = set()
     for key in renewable:
         if getattr(args, key) is unset:

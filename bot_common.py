@@ -188,6 +188,7 @@ def _number(convert, kind, accept, requirement):
 
 
 positive_int = _number(int, "a whole number", lambda v: v >= 1, "must be at least 1")
+at_least_two_int = _number(int, "a whole number", lambda v: v >= 2, "must be at least 2")
 non_negative_int = _number(int, "a whole number", lambda v: v >= 0, "must be 0 or more")
 seed_int = _number(int, "a whole number", lambda v: 0 <= v < 2**31, "must be between 0 and 2**31-1")
 positive_float = _number(float, "a number", lambda v: 0 < v < float("inf"), "must be a positive number")
