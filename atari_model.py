@@ -3,7 +3,11 @@
 Everything that decides what the network sees lives here, so that `bot_6_dqn.py` (play) and
 `bot_6_train.py` (training) can never disagree:
 
-* each RGB frame of 210x160 pixels becomes one 84x84 grey uint8 image (`preprocess`);
+* the screen of each step is the average of the emulator's last two frames or, for networks
+  trained before that choice existed, its last frame (`SCREENS`, `make_env`): SpaceInvaders
+  draws its lasers on alternate frames only, and after steps of 2 or 4 frames the last frame
+  keeps missing the same ones;
+* each RGB screen of 210x160 pixels becomes one 84x84 grey uint8 image (`preprocess`);
 * the network sees the last 4 such images stacked (`FrameStack`); at the start of a game the
   stack is filled with copies of the first image;
 * the network maps that stack to a distribution of returns for each action, represented
@@ -28,9 +32,16 @@ import bot_common
 
 FRAME_SIZE = 84  # frames are downsampled to 84x84, as the tutorial's model expected
 STACK = 4  # the last 4 frames are stacked, the tutorial's second input constraint
-FORMAT = "spaceinvaders-dqn-v2"  # identifies files written by this module
-READABLE_FORMATS = (FORMAT, "spaceinvaders-qrdqn-v1")  # v1: quantile heads only, same tensors
-PREPROCESSING = {
+FORMAT = "spaceinvaders-dqn-v3"  # identifies files written by this module
+# v2: no screen in the metadata (the last frame); v1: quantile heads only; same tensors
+READABLE_FORMATS = (FORMAT, "spaceinvaders-dqn-v2", "spaceinvaders-qrdqn-v1")
+# what the network sees of each step (the game itself is the same either way)
+SCREENS = {
+    "average": "the average of the last two emulator frames (ALE's color_averaging)",
+    "last": "the last emulator frame",
+}
+SCREEN = "average"  # for new networks; files without a screen in their metadata saw "last"
+PREPROCESSING = {  # the rest of the preprocessing, the same for every network
     "frame_size": FRAME_SIZE,
     "stack": STACK,
     "colour": "grey (cv2.COLOR_RGB2GRAY)",
@@ -41,6 +52,21 @@ PREPROCESSING = {
 
 class ModelError(bot_common.UserError):
     """A model file that cannot be used; the message names the file and what to do."""
+
+
+def make_env(env_id, screen, **kwargs):
+    """An Atari environment whose observations are the given screen (a key of SCREENS).
+
+    ALE's colour averaging only changes the picture: rewards, lives and the game's course are
+    those of the plain environment. The emulator applies it when the game is loaded, which
+    reset(seed=...) does, so seed the environment before its first step."""
+    env = bot_common.make_env(env_id, **kwargs)
+    ale = getattr(env.unwrapped, "ale", None)
+    if ale is None:
+        env.close()
+        raise bot_common.UserError(f"{env_id} is not an Atari game of ale-py: bot_6 plays Atari games only")
+    ale.setBool("color_averaging", screen == "average")
+    return env
 
 
 def preprocess(rgb_frame):
@@ -85,6 +111,8 @@ class QNetwork(nn.Module):
     for a categorical one (C51: N logits of the probabilities of the returns `support`, evenly
     spaced from -v_max to v_max).
     """
+
+    screen = "last"  # what it was trained to see (a key of SCREENS); kept in the file's metadata
 
     def __init__(self, n_actions, n_quantiles=None, n_atoms=None, v_max=10.0):
         super().__init__()
@@ -150,9 +178,10 @@ def save_model(network, path, card):
     """Write the weights (safetensors) and their card (JSON) atomically."""
     from safetensors.torch import save_file
 
-    card = dict(card, format=FORMAT, network=network.config(), preprocessing=PREPROCESSING)
+    preprocessing = dict(PREPROCESSING, screen=SCREENS[network.screen])
+    card = dict(card, format=FORMAT, network=network.config(), preprocessing=preprocessing)
     tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
-    metadata = {"format": FORMAT, "network": json.dumps(network.config())}
+    metadata = {"format": FORMAT, "network": json.dumps(network.config()), "screen": network.screen}
     bot_common.atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
     write_card(path, card)
 
@@ -204,6 +233,9 @@ def load_model(path, device="cpu"):
     try:
         config = json.loads(metadata["network"])
         network = QNetwork(int(config["n_actions"]), **network_shape(config))
+        network.screen = metadata.get("screen", "last")  # files older than the choice saw the last frame
+        if network.screen not in SCREENS:
+            raise ValueError(network.screen)
     except (KeyError, ValueError, TypeError):
         raise ModelError(f"{path} has no valid network description in its metadata: {hint}") from None
     expected = network.state_dict()

@@ -24,10 +24,12 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     Up to MAX_PARALLEL games run at once, one environment each, seeded once with seed + slot;
     when a game ends, its environment starts the next game (if any is left). max_steps caps
     the agent steps of one game (its score so far counts). record: a path for a video of
-    game 0. on_game_end(game, score) is called as each game ends.
+    game 0. on_game_end(game, score) is called as each game ends. The games show the screen
+    the network was trained on (network.screen).
     """
     rng = np.random.default_rng(seed)
-    envs = [bot_common.make_env(env_id, disable_env_checker=True) for _ in range(min(episodes, MAX_PARALLEL))]
+    envs = [atari_model.make_env(env_id, network.screen, disable_env_checker=True)
+            for _ in range(min(episodes, MAX_PARALLEL))]
     n_actions = envs[0].action_space.n
     if network.n_actions != n_actions:
         raise atari_model.ModelError(
@@ -117,11 +119,21 @@ def add_play_options(parser):
                         help="probability of a random action at each step (default %(default)s)")
     parser.add_argument("--max-steps", type=bot_common.positive_int, default=None,
                         help="end each game after this many agent steps (default: play to the end)")
+    parser.add_argument("--screen", choices=["model", *sorted(atari_model.SCREENS)], default="model",
+                        help="what the network is shown of each step: the screen it was trained on "
+                             "(default), the average of the last two emulator frames, or the last one")
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                         help="where the network runs (default auto: cuda when present)")
     parser.add_argument("--threads", type=bot_common.positive_int, default=os.cpu_count() or 1,
                         help="CPU threads for the network (default: the number of cores, %(default)s); "
                              "use 1 while another program keeps the cores busy")
+
+
+def show_screen(network, screen):
+    """Let the network see `screen` (a key of SCREENS) instead of its own; "model" keeps its own."""
+    if screen != "model":
+        network.screen = screen
+    return network
 
 
 def prepare_play(args):
@@ -145,6 +157,8 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     if args.record and os.path.splitext(args.record)[1].lower() not in (".mp4", ".avi", ".gif"):
         parser.error("--record needs a path ending in .mp4, .avi or .gif")
+    if args.save_score and args.screen != "model":
+        parser.error("--save-score records the model's score as it plays by default: leave out --screen")
     return args
 
 
@@ -152,7 +166,7 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         device = prepare_play(args)
-        network = atari_model.load_model(args.model, device)
+        network = show_screen(atari_model.load_model(args.model, device), args.screen)
         start = time.perf_counter()
         scores, frames = play(network, args.episodes, args.seed, args.env, args.epsilon, device,
                               args.max_steps, args.record,

@@ -15,7 +15,9 @@ copy that computes the labels, refreshed every TARGET_UPDATE updates). On top of
   never sampled, since the state that would follow is not stored.
 
 Training plays `SpaceInvaders-v0`, the environment bot_6 plays (sticky actions 0.25, 2-4 frames
-per step), through gymnasium's vector API, with the preprocessing of atari_model.
+per step), through gymnasium's vector API, with the preprocessing of atari_model; by default the
+network sees the average of the last two emulator frames of each step (`--screen`), so that
+the lasers, drawn on alternate frames only, show on every screen.
 """
 
 import argparse
@@ -66,7 +68,7 @@ MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NA
 
 # Options that fix the run: read back from the checkpoint on --resume, never changed by it,
 # except those of the two groups below when given anew on the command line.
-RUN_OPTIONS = ("env", "seed", "num_envs", "buffer_size", "batch_size", "train_every", "learning_starts",
+RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size", "train_every", "learning_starts",
                "learning_rate", "adam_eps", "gamma", "n_step", "head", "n_quantiles", "n_atoms", "v_max",
                "target_update",
                "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
@@ -76,11 +78,12 @@ RUN_OPTIONS = ("env", "seed", "num_envs", "buffer_size", "batch_size", "train_ev
 ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
 # Options that steer learning but may be given anew on --resume, to change the learning rate or
 # the replay ratio of a run that has stopped improving: each change is a point [step, value] of
-# the option's schedule (`learning_rate_schedule`, `train_every_schedule`), kept in the checkpoint
-# and the model card, and every row of train_log.csv says the values in use.
-SCHEDULED_OPTIONS = {"learning_rate": "learning rate", "train_every": "steps per update"}
+# the option's schedule (`learning_rate_schedule`, ...), kept in the checkpoint and the model
+# card, and every row of train_log.csv says the values in use. --screen too: a network trained
+# on the last frame can go on learning from the averaged screen.
+SCHEDULED_OPTIONS = {"learning_rate": "learning rate", "train_every": "steps per update", "screen": "screen"}
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
-                "loss", "steps_per_s", "learning_rate", "train_every"]
+                "loss", "steps_per_s", "learning_rate", "train_every", "screen"]
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
 PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
 ALGORITHMS = {"qr": "QR-DQN", "c51": "C51"}  # --head: the name in model cards and on the curve
@@ -223,9 +226,9 @@ def epsilon_at(step, args):
     return args.epsilon_start + fraction * (args.epsilon_end - args.epsilon_start)
 
 
-def make_vector_env(env_id, n):
+def make_vector_env(env_id, n, screen):
     # the env checker's per-step checks are needless for ale-py's own, well-tested envs
-    return gym.vector.SyncVectorEnv([lambda: bot_common.make_env(env_id, disable_env_checker=True)
+    return gym.vector.SyncVectorEnv([lambda: atari_model.make_env(env_id, screen, disable_env_checker=True)
                                      for _ in range(n)],
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
@@ -364,6 +367,8 @@ def plot_curve(train_log, eval_log, png, title):
 
 def change_label(key, value):
     """How the curve names a new value of a scheduled option."""
+    if key == "screen":
+        return f"{value} screen"
     return f"lr {float(value):g}" if key == "learning_rate" else f"1 update per {int(value)} steps"
 
 
@@ -382,7 +387,7 @@ def schedule_options(progress, args):
     for key, name in SCHEDULED_OPTIONS.items():
         schedule = progress[key + "_schedule"]
         if schedule[-1][1] != getattr(args, key):
-            print(f"{name} {schedule[-1][1]:g} -> {getattr(args, key):g} from step {progress['step']}",
+            print(f"{name} {schedule[-1][1]} -> {getattr(args, key)} from step {progress['step']}",
                   file=sys.stderr, flush=True)
             schedule.append([progress["step"], getattr(args, key)])
 
@@ -402,6 +407,7 @@ def load_checkpoint(path):
         raise bot_common.UserError(f"--resume: {path} is not a readable checkpoint ({str(error).splitlines()[0][:80]}); "
                          "start a new run in another --out") from None
     state["options"].setdefault("head", "qr")  # checkpoints older than the choice of head are QR-DQN
+    state["options"].setdefault("screen", "last")  # ... and than the averaged screen saw the last frame
     # checkpoints older than an option's schedule ran at one value of it throughout
     for key in SCHEDULED_OPTIONS:
         state["progress"].setdefault(key + "_schedule", [[0, state["options"][key]]])
@@ -415,6 +421,7 @@ class Learner:
         self.args, self.device = args, device
         shape = head_arguments(args)
         self.online = atari_model.QNetwork(n_actions, **shape).to(device)
+        self.online.screen = args.screen  # what the evaluations show it, and its files record
         self.target = atari_model.QNetwork(n_actions, **shape).to(device)
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()
@@ -477,8 +484,8 @@ class Learner:
 class TrainingGames:
     """The games training plays side by side, with their frame stacks, lives, scores and frame counts."""
 
-    def __init__(self, env_id, n):
-        self.envs = make_vector_env(env_id, n)
+    def __init__(self, env_id, n, screen):
+        self.envs = make_vector_env(env_id, n, screen)
         self.n_actions = int(self.envs.single_action_space.n)
         self.stack = atari_model.FrameStack(n)
 
@@ -584,7 +591,7 @@ def train(args):
     elif os.path.exists(run.checkpoint):
         raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
     rng = bot_common.seed_everything(args.seed)
-    games = TrainingGames(args.env, args.num_envs)
+    games = TrainingGames(args.env, args.num_envs, args.screen)
     learner = Learner(games.n_actions, args, device)
     progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0, "best_eval": -1.0,
                 "evals": 0, **{key + "_schedule": [[0, getattr(args, key)]] for key in SCHEDULED_OPTIONS}}
@@ -688,6 +695,7 @@ def export_last(args):
     outputs = shape.get("n_atoms") or shape["n_quantiles"]
     network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // outputs, **shape)
     network.load_state_dict(state["online"])
+    network.screen = args.screen
     progress = state["progress"]
     atari_model.save_model(network, run.last, model_card(args, progress, progress["hours"]))
     return run.last
@@ -709,8 +717,12 @@ def export_average(args):
     networks = [atari_model.load_model(path) for path in chosen]
     if any(n.config() != networks[0].config() for n in networks):
         raise bot_common.UserError(f"--average: the networks in {folder} differ in shape")
+    if any(n.screen != networks[0].screen for n in networks):
+        raise bot_common.UserError(f"--average: the newest {args.average} networks in {folder} were trained "
+                                   "on different screens; ask for fewer")
     states = [n.state_dict() for n in networks]
     average = atari_model.QNetwork(**networks[0].config())
+    average.screen = networks[0].screen
     average.load_state_dict({key: torch.stack([state[key] for state in states]).mean(dim=0)
                              for key in states[0]})
     card = atari_model.read_card(chosen[-1])
@@ -776,6 +788,9 @@ def parse_args(argv):
     add("--precision", choices=["auto", "bf16", "fp32"], default="auto",
         help="arithmetic of the network during training (auto: bf16 where the hardware is fast at it)")
     add("--env", default=bot_6_dqn.ENV_ID, help="Atari environment id to train and evaluate on")
+    add("--screen", choices=sorted(atari_model.SCREENS), default=atari_model.SCREEN,
+        help="what the network sees of each step: the average of the last two emulator frames, or the "
+             "last one (may be given anew on --resume)")
     add("--model-name", default=MODEL_NAME, help="file name (without .safetensors) of the best model")
     add("--num-envs", type=pos, default=NUM_ENVS, help="games played side by side")
     add("--buffer-size", type=pos, default=BUFFER_SIZE, help="replay buffer size in transitions")

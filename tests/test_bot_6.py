@@ -58,8 +58,69 @@ def test_shipped_model_card_is_true():
     card = atari_model.read_card(SHIPPED)
     assert card["env"] == "SpaceInvaders-v0"
     assert card["network"] == atari_model.load_model(SHIPPED).config()
-    assert card["preprocessing"] == atari_model.PREPROCESSING
+    screen = atari_model.load_model(SHIPPED).screen
+    assert card["preprocessing"] == dict(atari_model.PREPROCESSING, screen=atari_model.SCREENS[screen])
     assert card["trained_frames"] > 0 and card["training_hours"] > 0
+
+
+def test_averaged_screen_changes_the_picture_not_the_game():
+    """The averaged screen shows SpaceInvaders' lasers, drawn on alternate frames only, on every
+    screen; the game (rewards, lives, frames, its end) is the plain environment's."""
+    envs = {screen: atari_model.make_env("SpaceInvaders-v0", screen) for screen in ("average", "last")}
+    actions = np.random.default_rng(0).integers(6, size=400)
+    seen = {}
+    for screen, env in envs.items():
+        obs, info = env.reset(seed=5)
+        steps = []
+        for action in actions:
+            obs, reward, terminated, truncated, info = env.step(int(action))
+            steps.append((obs, reward, terminated, truncated, info["lives"], info["episode_frame_number"]))
+            if terminated or truncated:
+                break
+        env.close()
+        seen[screen] = steps
+    assert [s[1:] for s in seen["average"]] == [s[1:] for s in seen["last"]]
+    assert any(s[1] > 0 for s in seen["last"])  # the random player did score
+    assert sum((a[0] != b[0]).any() for a, b in zip(seen["average"], seen["last"])) > len(actions) // 2
+    # one frame per step: the averaged screen lights exactly the pixels lit in either of the last
+    # two frames, and the lasers come and go on the plain one
+    frames = {}
+    for screen in ("average", "last"):
+        env = atari_model.make_env("SpaceInvaders-v0", screen, frameskip=1)
+        env.reset(seed=5)
+        frames[screen] = np.array([env.step(int(action))[0] for action in actions[:200]]).any(axis=-1)
+        env.close()
+    lit, lit_before = frames["last"][1:], frames["last"][:-1]
+    assert np.array_equal(frames["average"][1:], lit | lit_before)
+    assert (lit != lit_before).any(axis=(1, 2)).mean() > 0.25
+    with pytest.raises(atari_model.bot_common.UserError, match="not an Atari game"):
+        atari_model.make_env("FrozenLake-v1", "average")
+
+
+def test_model_files_keep_their_screen(run, tmp_path):
+    network = atari_model.QNetwork(6, 5)
+    network.screen = "average"
+    path = str(tmp_path / "average.safetensors")
+    atari_model.save_model(network, path, {"env": "SpaceInvaders-v0"})
+    assert atari_model.load_model(path).screen == "average"
+    assert atari_model.read_card(path)["preprocessing"]["screen"] == atari_model.SCREENS["average"]
+    tensors = {k: v.contiguous() for k, v in network.state_dict().items()}
+    older = str(tmp_path / "older.safetensors")  # written before the screen was recorded
+    save_file(tensors, older, metadata={"format": atari_model.FORMAT, "network": '{"n_actions": 6, "n_quantiles": 5}'})
+    assert atari_model.load_model(older).screen == "last"
+    odd = str(tmp_path / "odd.safetensors")
+    save_file(tensors, odd, metadata={"format": atari_model.FORMAT, "screen": "blurred",
+                                      "network": '{"n_actions": 6, "n_quantiles": 5}'})
+    with pytest.raises(atari_model.ModelError, match="no valid network description"):
+        atari_model.load_model(odd)
+    refused = run("bot_6_dqn.py", "--model", path, "--screen", "last", "--save-score")
+    assert refused.returncode == 2 and "--save-score" in refused.stderr.strip().splitlines()[-1]
+    # by default a network sees the screen it was trained on
+    shown = {screen: run("bot_6_dqn.py", "--model", path, "--screen", screen, "--episodes", 1, "--max-steps", 300,
+                         "--epsilon", 0).stdout for screen in ("average", "model")}
+    assert shown["model"].splitlines()[:-1] == shown["average"].splitlines()[:-1]  # the timing line aside
+    not_atari = run("bot_6_dqn.py", "--env", "FrozenLake-v1", "--model", path, "--episodes", 1)
+    assert not_atari.returncode == 1 and "not an Atari game" in not_atari.stderr.strip().splitlines()[-1]
 
 
 def test_same_seed_same_play(run):
@@ -262,16 +323,17 @@ def test_old_log_rows_get_the_scheduled_values(tmp_path):
     """A train_log.csv written before the scheduled options' columns gets them filled in from the schedules."""
     import bot_6_train
 
-    old_fields = [f for f in bot_6_train.TRAIN_FIELDS if f not in ("learning_rate", "train_every")]
+    old_fields = [f for f in bot_6_train.TRAIN_FIELDS if f not in bot_6_train.SCHEDULED_OPTIONS]
     with open(tmp_path / "train_log.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=old_fields)
         writer.writeheader()
         writer.writerows({**dict.fromkeys(old_fields, ""), "step": step} for step in (100, 200, 300, 400))
-    schedules = {"learning_rate": [[0, 1e-4], [200, 2e-5]], "train_every": [[0, 16], [100, 8]]}
+    schedules = {"learning_rate": [[0, 1e-4], [200, 2e-5]], "train_every": [[0, 16], [100, 8]],
+                 "screen": [[0, "last"]]}
     bot_6_train.Run(str(tmp_path), "m").start_logs(300, schedules)
     rows = read_rows(tmp_path / "train_log.csv")
-    assert [(r["step"], float(r["learning_rate"]), int(r["train_every"])) for r in rows] == [
-        ("100", 1e-4, 16), ("200", 1e-4, 8), ("300", 2e-5, 8)]
+    assert [(r["step"], float(r["learning_rate"]), int(r["train_every"]), r["screen"]) for r in rows] == [
+        ("100", 1e-4, 16, "last"), ("200", 1e-4, 8, "last"), ("300", 2e-5, 8, "last")]
     assert bot_6_train.scheduled_value([[0, 1e-4], [200, 2e-5], [500, 1e-5]], 501) == 1e-5
 
 
@@ -409,12 +471,17 @@ def test_train_c51_resume_and_play(run, tmp_path):
     out = tmp_path / "c51"
     short = [*map(str, TINY)]
     short[short.index("--steps") + 1] = "1600"
-    first = run("bot_6_train.py", "--out", out, *short, "--head", "c51", "--n-atoms", 21, "--v-max", 5)
+    first = run("bot_6_train.py", "--out", out, *short, "--head", "c51", "--n-atoms", 21, "--v-max", 5,
+                "--screen", "last")
     assert first.returncode == 0, first.stderr
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--head", "qr")
+    # the head stays; the screen may change, as a network trained on the last frame goes on learning
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--head", "qr", "--screen", "average")
     assert resumed.returncode == 0, resumed.stderr
+    assert "screen last -> average from step 1600" in resumed.stderr
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["options"]["head"] == "c51" and state["progress"]["step"] == 2400 and state["progress"]["updates"] > 0
+    assert state["progress"]["screen_schedule"] == [[0, "last"], [1600, "average"]]
+    assert [r["screen"] for r in read_rows(out / "train_log.csv")] == ["last"] * 4 + ["average"] * 2
     assert state["online"]["head.weight"].shape == (6 * 21, 512)
     losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
     assert losses and all(0 < loss < np.log(21) + 1 for loss in losses)  # a cross-entropy over 21 atoms
@@ -424,8 +491,12 @@ def test_train_c51_resume_and_play(run, tmp_path):
     play_lines(run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100), 1)
     exported = run("bot_6_train.py", "--out", out, "--export")
     assert exported.returncode == 0, exported.stderr
-    assert atari_model.load_model(str(out / "last.safetensors")).config()["n_atoms"] == 21
+    last = atari_model.load_model(str(out / "last.safetensors"))
+    assert last.config()["n_atoms"] == 21 and last.screen == "average"
+    assert atari_model.load_model(str(model)).screen == "last"  # evaluated at step 1600, before the change
     old = {"format": "bot_6_train-checkpoint-v1", "options": {"learning_rate": 1e-4, "train_every": 16},
            "progress": {}}  # a checkpoint from before the choice of head
     torch.save(old, tmp_path / "old.pt")
-    assert bot_6_train.load_checkpoint(str(tmp_path / "old.pt"))["options"]["head"] == "qr"
+    old = bot_6_train.load_checkpoint(str(tmp_path / "old.pt"))
+    assert old["options"]["head"] == "qr" and old["options"]["screen"] == "last"
+    assert old["progress"]["screen_schedule"] == [[0, "last"]]
