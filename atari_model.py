@@ -109,16 +109,17 @@ class QNetwork(nn.Module):
 
     Give `n_quantiles` for a quantile head (QR-DQN: N quantiles of the return) or `n_atoms`
     for a categorical one (C51: N logits of the probabilities of the returns `support`, evenly
-    spaced from -v_max to v_max).
+    spaced from -v_max to v_max). `screen` (a key of SCREENS) is what it is trained to see: not
+    part of its shape, so not in config(), but kept in its file's metadata.
     """
 
-    screen = "last"  # what it was trained to see (a key of SCREENS); kept in the file's metadata
-
-    def __init__(self, n_actions, n_quantiles=None, n_atoms=None, v_max=10.0):
+    def __init__(self, n_actions, n_quantiles=None, n_atoms=None, v_max=10.0, screen="last"):
         super().__init__()
         if (n_quantiles is None) == (n_atoms is None):
             raise ValueError("a QNetwork has either n_quantiles or n_atoms")
-        self.n_actions = n_actions
+        if screen not in SCREENS:
+            raise ValueError(f"unknown screen {screen!r}")
+        self.n_actions, self.screen = n_actions, screen
         self.n_quantiles, self.n_atoms, self.v_max = n_quantiles, n_atoms, float(v_max)
         self.categorical = n_atoms is not None
         n_outputs = self.n_outputs = n_atoms if self.categorical else n_quantiles
@@ -232,10 +233,8 @@ def load_model(path, device="cpu"):
         raise ModelError(f"{path} is a safetensors file but not a {FORMAT} model: {hint}")
     try:
         config = json.loads(metadata["network"])
-        network = QNetwork(int(config["n_actions"]), **network_shape(config))
-        network.screen = metadata.get("screen", "last")  # files older than the choice saw the last frame
-        if network.screen not in SCREENS:
-            raise ValueError(network.screen)
+        # files older than the choice of screen saw the last frame
+        network = QNetwork(int(config["n_actions"]), **network_shape(config), screen=metadata.get("screen", "last"))
     except (KeyError, ValueError, TypeError):
         raise ModelError(f"{path} has no valid network description in its metadata: {hint}") from None
     expected = network.state_dict()

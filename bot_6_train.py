@@ -420,8 +420,8 @@ class Learner:
     def __init__(self, n_actions, args, device):
         self.args, self.device = args, device
         shape = head_arguments(args)
-        self.online = atari_model.QNetwork(n_actions, **shape).to(device)
-        self.online.screen = args.screen  # what the evaluations show it, and its files record
+        # the screen is what the evaluations show it, and what its files record
+        self.online = atari_model.QNetwork(n_actions, **shape, screen=args.screen).to(device)
         self.target = atari_model.QNetwork(n_actions, **shape).to(device)
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()
@@ -693,9 +693,9 @@ def export_last(args):
     args.bf16 = use_bf16(args.precision, atari_model.pick_device(args.device))
     shape = head_arguments(args)
     outputs = shape.get("n_atoms") or shape["n_quantiles"]
-    network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // outputs, **shape)
+    network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // outputs, **shape,
+                                   screen=args.screen)
     network.load_state_dict(state["online"])
-    network.screen = args.screen
     progress = state["progress"]
     atari_model.save_model(network, run.last, model_card(args, progress, progress["hours"]))
     return run.last
@@ -721,8 +721,7 @@ def export_average(args):
         raise bot_common.UserError(f"--average: the newest {args.average} networks in {folder} were trained "
                                    "on different screens; ask for fewer")
     states = [n.state_dict() for n in networks]
-    average = atari_model.QNetwork(**networks[0].config())
-    average.screen = networks[0].screen
+    average = atari_model.QNetwork(**networks[0].config(), screen=networks[0].screen)
     average.load_state_dict({key: torch.stack([state[key] for state in states]).mean(dim=0)
                              for key in states[0]})
     card = atari_model.read_card(chosen[-1])

@@ -98,8 +98,7 @@ def test_averaged_screen_changes_the_picture_not_the_game():
 
 
 def test_model_files_keep_their_screen(run, tmp_path):
-    network = atari_model.QNetwork(6, 5)
-    network.screen = "average"
+    network = atari_model.QNetwork(6, 5, screen="average")
     path = str(tmp_path / "average.safetensors")
     atari_model.save_model(network, path, {"env": "SpaceInvaders-v0"})
     assert atari_model.load_model(path).screen == "average"
