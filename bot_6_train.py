@@ -13,6 +13,8 @@ copy that computes the labels, refreshed every TARGET_UPDATE updates). On top of
   score that is logged is the raw one, the rewards used for learning are clipped to -1, 0, +1;
 * bootstrapping stops on termination only: transitions whose n steps cross a truncation are
   never sampled, since the state that would follow is not stored.
+* replay draws transitions uniformly, or (`--replay prioritized`) in proportion to a power of
+  the loss each had when last replayed, its loss then weighed to undo part of that bias.
 
 Training plays `SpaceInvaders-v0`, the environment bot_6 plays (sticky actions 0.25, 2-4 frames
 per step), through gymnasium's vector API, with the preprocessing of atari_model; by default the
@@ -21,6 +23,7 @@ the lasers, drawn on alternate frames only, show on every screen.
 """
 
 import argparse
+import collections
 import csv
 import glob
 import json
@@ -44,6 +47,9 @@ STEPS = 10_000_000  # environment steps (agent decisions) in all, about 3 emulat
 NUM_ENVS = 8  # games played side by side while collecting experience
 BUFFER_SIZE = 1_000_000  # transitions kept for replay (7 KB each: one 84x84 frame and a few bytes)
 BATCH_SIZE = 64  # transitions per gradient update
+REPLAY = "uniform"  # how transitions are drawn for replay: "uniform", or "prioritized" by their last loss
+PRIORITY_EXPONENT = 0.5  # prioritized: P(i) in proportion to loss_i^alpha (0: uniform) ...
+IMPORTANCE_EXPONENT = 0.5  # ... and each loss weighed by P(i)^-beta (1: unbiased), as in Dopamine's Rainbow
 TRAIN_EVERY = 16  # environment steps per gradient update: each transition is replayed 4 times
 LEARNING_STARTS = 20_000  # environment steps stored (after each start or resume) before learning
 LEARNING_RATE = 1e-4  # Adam
@@ -68,7 +74,8 @@ MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NA
 
 # Options that fix the run: read back from the checkpoint on --resume, never changed by it,
 # except those of the two groups below when given anew on the command line.
-RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size", "train_every", "learning_starts",
+RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size", "replay", "priority_exponent",
+               "importance_exponent", "train_every", "learning_starts",
                "learning_rate", "adam_eps", "gamma", "n_step", "head", "n_quantiles", "n_atoms", "v_max",
                "target_update",
                "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
@@ -79,11 +86,15 @@ ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
 # Options that steer learning but may be given anew on --resume, to change the learning rate or
 # the replay ratio of a run that has stopped improving: each change is a point [step, value] of
 # the option's schedule (`learning_rate_schedule`, ...), kept in the checkpoint and the model
-# card, and every row of train_log.csv says the values in use. --screen too: a network trained
-# on the last frame can go on learning from the averaged screen.
-SCHEDULED_OPTIONS = {"learning_rate": "learning rate", "train_every": "steps per update", "screen": "screen"}
+# card, and every row of train_log.csv says the values in use. --screen and --replay too: a
+# network trained on the last frame, or with uniform replay, can go on with the other.
+# Each key: its name in messages, and how the curve labels a new value (from a CSV string).
+SCHEDULED_OPTIONS = {"learning_rate": ("learning rate", lambda value: f"lr {float(value):g}"),
+                     "train_every": ("steps per update", lambda value: f"1 update per {int(value)} steps"),
+                     "screen": ("screen", lambda value: f"{value} screen"),
+                     "replay": ("replay", lambda value: f"{value} replay")}
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
-                "loss", "steps_per_s", "learning_rate", "train_every", "screen"]
+                "loss", "steps_per_s", "learning_rate", "train_every", "screen", "replay"]
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
 PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
 ALGORITHMS = {"qr": "QR-DQN", "c51": "C51"}  # --head: the name in model cards and on the curve
@@ -132,40 +143,147 @@ class ReplayBuffer:
             positions.append(np.where(self.first[games, newest], newest, (newest - 1) % self.capacity))
         return self.frames[games[:, None], np.stack(positions[::-1], axis=1)]
 
+    def n_step_returns(self, games, slots):
+        """For transitions (games[k], slots[k]): the n-step return G, the discount g^n (0 where the
+        n steps reach a terminal step) and whether the transition can be learned from at all
+        (False where its n steps cross a truncation: there is nothing to bootstrap from)."""
+        returns = np.zeros(len(slots), dtype=np.float32)
+        alive = np.ones(len(slots), dtype=bool)
+        valid = np.ones(len(slots), dtype=bool)
+        for k in range(self.n_step):
+            j = (slots + k) % self.capacity
+            returns += alive * self.gamma**k * self.rewards[games, j]
+            ends = self.terminal[games, j]
+            # a new game starts without a terminal step: truncation
+            valid &= ~(alive & ~ends & self.first[games, (j + 1) % self.capacity])
+            alive &= ~ends
+        return returns, (alive * self.gamma**self.n_step).astype(np.float32), valid
+
+    def batch(self, games, slots, weights=None):
+        return Batch(self.stacks(games, slots), self.actions[games, slots].astype(np.int64),
+                     *self.n_step_returns(games, slots)[:2],
+                     self.stacks(games, (slots + self.n_step) % self.capacity), weights, (games, slots))
+
     def sample(self, batch_size):
-        """A batch of n-step transitions: (states, actions, returns, discounts, next_states)."""
+        """A batch of n-step transitions drawn uniformly among those that can be learned from."""
         full = self.size == self.capacity
         oldest = self.pos if full else 0
         low = atari_model.STACK - 1 if full else 0  # older slots' stacks may be overwritten
         high = self.size - 1 - self.n_step  # slot i + n must already be written
-        games, slots, returns, discounts = [], [], [], []
-        found = 0
+        games, slots, found = [], [], 0
         while found < batch_size:
             g = self.rng.integers(self.n_envs, size=batch_size)
             i = (oldest + self.rng.integers(low, high + 1, size=batch_size)) % self.capacity
-            ret = np.zeros(batch_size, dtype=np.float32)
-            alive = np.ones(batch_size, dtype=bool)
-            valid = np.ones(batch_size, dtype=bool)
-            for k in range(self.n_step):
-                j = (i + k) % self.capacity
-                ret += alive * self.gamma**k * self.rewards[g, j]
-                ends = self.terminal[g, j]
-                # a new game starts without a terminal step: truncation, nothing to bootstrap from
-                valid &= ~(alive & ~ends & self.first[g, (j + 1) % self.capacity])
-                alive &= ~ends
-            games.append(g[valid]); slots.append(i[valid]); returns.append(ret[valid])
-            discounts.append((alive * self.gamma**self.n_step).astype(np.float32)[valid])
+            valid = self.n_step_returns(g, i)[2]
+            games.append(g[valid]); slots.append(i[valid])
             found += int(valid.sum())
-        g, i = np.concatenate(games)[:batch_size], np.concatenate(slots)[:batch_size]
-        return (self.stacks(g, i), self.actions[g, i].astype(np.int64),
-                np.concatenate(returns)[:batch_size], np.concatenate(discounts)[:batch_size],
-                self.stacks(g, (i + self.n_step) % self.capacity))
+        return self.batch(np.concatenate(games)[:batch_size], np.concatenate(slots)[:batch_size])
+
+    def update_priorities(self, where, losses):
+        """Uniform replay has no priorities to learn."""
+
+
+# what a replay buffer hands the learner: the n-step transitions, their importance weights
+# (None: all alike) and where they are stored (games, slots), to update their priorities
+Batch = collections.namedtuple("Batch", "states actions returns discounts next_states weights where")
+
+
+class SumTree:
+    """Non-negative priorities of `size` items, summed pairwise up a binary tree, so that drawing
+    an item with probability priority / total and changing priorities take log2(size) steps."""
+
+    def __init__(self, size):
+        self.leaves = 1 << max(1, (size - 1).bit_length())  # a power of two, at least `size`
+        self.tree = np.zeros(2 * self.leaves)  # node k has children 2k and 2k+1; the root is node 1
+
+    def total(self):
+        return self.tree[1]
+
+    def get(self, items):
+        return self.tree[items + self.leaves]
+
+    def set(self, items, priorities):
+        nodes = items + self.leaves
+        self.tree[nodes] = priorities
+        while nodes[0] > 1:  # all leaves are at one depth; a node listed twice gets the same sum twice
+            nodes = nodes // 2
+            self.tree[nodes] = self.tree[2 * nodes] + self.tree[2 * nodes + 1]
+
+    def find(self, values):
+        """For each value in [0, total): the item where the running sum of priorities passes it."""
+        nodes = np.ones(len(values), dtype=np.int64)
+        while nodes[0] < self.leaves:
+            left = self.tree[2 * nodes]
+            right = values >= left
+            values = np.where(right, values - left, values)
+            nodes = 2 * nodes + right
+        return nodes - self.leaves
+
+
+class PrioritizedReplayBuffer(ReplayBuffer):
+    """Replay in proportion to how badly each transition was last predicted (Schaul et al. 2016).
+
+    P(i) = p_i / sum_k p_k with p_i = loss_i^alpha, the loss of transition i when it was last
+    replayed (a new transition gets the largest priority so far, so that it is seen soon);
+    learning weighs each sampled loss by w_i = (P(i) / min_batch P)^-beta, which undoes part of
+    the bias of not sampling uniformly. Only transitions that can be learned from have a
+    priority above zero: a slot gets its priority once its n steps are stored, and loses it when
+    it is rewritten or when its frame stack would reach into frames already overwritten.
+    """
+
+    def __init__(self, n_envs, capacity, n_step, gamma, rng, priority_exponent, importance_exponent):
+        super().__init__(n_envs, capacity, n_step, gamma, rng)
+        self.priorities = SumTree(self.n_envs * self.capacity)  # item e * capacity + slot
+        self.alpha, self.beta = priority_exponent, importance_exponent
+        self.largest = 1.0
+        self.every_game = np.arange(self.n_envs)
+
+    def items(self, games, slots):
+        return games * self.capacity + slots
+
+    def add(self, frames, first, actions, rewards, terminal):
+        p = self.pos
+        super().add(frames, first, actions, rewards, terminal)
+        at = lambda slot: self.items(self.every_game, np.full(self.n_envs, slot % self.capacity))
+        unusable = [at(p)]  # the new slot's n steps are still to come
+        if self.size == self.capacity:  # this stack now reaches into the frame just written
+            unusable.append(at(p + atari_model.STACK - 1))
+        self.priorities.set(np.concatenate(unusable), 0.0)
+        if self.size > self.n_step:  # the slot n steps back now has all its rewards
+            slots = np.full(self.n_envs, (p - self.n_step) % self.capacity)
+            valid = self.n_step_returns(self.every_game, slots)[2]
+            self.priorities.set(self.items(self.every_game, slots), np.where(valid, self.largest, 0.0))
+
+    def can_sample(self):
+        return self.priorities.total() > 0
+
+    def sample(self, batch_size):
+        """A batch drawn in proportion to priority, one draw from each of batch_size equal parts
+        of the total, with its importance weights."""
+        total = self.priorities.total()
+        values = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / batch_size)
+        items = self.priorities.find(np.minimum(values, np.nextafter(total, 0)))
+        chosen = self.priorities.get(items)
+        while not chosen.all():  # rounding in the sums can land on an empty item: draw those again
+            again = chosen == 0
+            items[again] = self.priorities.find(self.rng.random(int(again.sum())) * total)
+            chosen = self.priorities.get(items)
+        weights = (chosen / chosen.min()) ** -self.beta
+        games, slots = np.divmod(items, self.capacity)
+        return self.batch(games, slots, weights.astype(np.float32))
+
+    def update_priorities(self, where, losses):
+        """Each replayed transition's new priority: its loss^alpha (a little above zero, so that
+        it can be drawn again)."""
+        priorities = (np.asarray(losses, dtype=np.float64) + 1e-6) ** self.alpha
+        self.largest = max(self.largest, float(priorities.max()))
+        self.priorities.set(self.items(*where), priorities)
 
 
 def quantile_huber_loss(predicted, target):
-    """QR-DQN loss between predicted quantiles [B, N] and target samples [B, N'].
+    """QR-DQN loss of each transition [B], between predicted quantiles [B, N] and target samples [B, N'].
 
-    L = mean_b sum_i mean_j |tau_i - 1{u_ij < 0}| * huber(u_ij),  u_ij = target_j - predicted_i,
+    L_b = sum_i mean_j |tau_i - 1{u_ij < 0}| * huber(u_ij),  u_ij = target_j - predicted_i,
     with tau_i = (2i + 1) / 2N the quantile fractions that predicted_i estimates.
     """
     n = predicted.shape[1]
@@ -173,7 +291,7 @@ def quantile_huber_loss(predicted, target):
     u = target[:, None, :] - predicted[:, :, None]
     huber = torch.where(u.abs() <= 1.0, 0.5 * u * u, u.abs() - 0.5)
     weight = (tau[None, :, None] - (u.detach() < 0).float()).abs()
-    return (weight * huber).mean(dim=2).sum(dim=1).mean()
+    return (weight * huber).mean(dim=2).sum(dim=1)
 
 
 def quantile_target(target_net, next_out, returns, discounts):
@@ -194,8 +312,9 @@ def categorical_target(target_net, next_out, returns, discounts):
 
 
 def categorical_loss(predicted, target):
-    """C51 loss: the cross-entropy -sum_i m_i log p_i between target m and predicted logits [B, N]."""
-    return -(target * predicted.log_softmax(dim=1)).sum(dim=1).mean()
+    """C51 loss of each transition [B]: the cross-entropy -sum_i m_i log p_i between target m and
+    predicted logits [B, N]."""
+    return -(target * predicted.log_softmax(dim=1)).sum(dim=1)
 
 
 def categorical_projection(values, probabilities, v_max):
@@ -214,6 +333,13 @@ def categorical_projection(values, probabilities, v_max):
 
 # --head: how each head turns the target network's output into its target, and its loss
 HEAD_RULES = {"qr": (quantile_target, quantile_huber_loss), "c51": (categorical_target, categorical_loss)}
+
+
+def make_replay(args, rng):
+    if args.replay == "prioritized":
+        return PrioritizedReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng,
+                                       args.priority_exponent, args.importance_exponent)
+    return ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
 
 
 def crossed(step, advance, every):
@@ -335,7 +461,8 @@ def plot_curve(train_log, eval_log, png, title):
         by_frames.plot(column(train, "frames", 1e6), column(train, "score_mean"), color="tab:blue", alpha=0.5,
                        linewidth=1, label="training games (epsilon-greedy)")
         for before, row in zip(train, train[1:]):  # where a resume changed the learning rate or replay ratio
-            changes = [change_label(key, row[key]) for key in SCHEDULED_OPTIONS if row.get(key) != before.get(key)]
+            changes = [label(row[key]) for key, (_, label) in SCHEDULED_OPTIONS.items()
+                       if row.get(key) != before.get(key)]
             if changes:
                 for ax, x_key, scale in axes:
                     ax.axvline(float(before[x_key]) / scale, color="tab:green", linestyle="--", linewidth=1)
@@ -365,13 +492,6 @@ def plot_curve(train_log, eval_log, png, title):
     plt.close(fig)
 
 
-def change_label(key, value):
-    """How the curve names a new value of a scheduled option."""
-    if key == "screen":
-        return f"{value} screen"
-    return f"lr {float(value):g}" if key == "learning_rate" else f"1 update per {int(value)} steps"
-
-
 def scheduled_value(schedule, step):
     """The value in use for the steps leading up to `step` (a change at step S applies after S)."""
     current = schedule[0][1]
@@ -384,7 +504,7 @@ def scheduled_value(schedule, step):
 def schedule_options(progress, args):
     """A scheduled option whose value differs from its schedule's last (given anew on --resume)
     becomes a new point of that schedule."""
-    for key, name in SCHEDULED_OPTIONS.items():
+    for key, (name, _) in SCHEDULED_OPTIONS.items():
         schedule = progress[key + "_schedule"]
         if schedule[-1][1] != getattr(args, key):
             print(f"{name} {schedule[-1][1]} -> {getattr(args, key)} from step {progress['step']}",
@@ -408,6 +528,7 @@ def load_checkpoint(path):
                          "start a new run in another --out") from None
     state["options"].setdefault("head", "qr")  # checkpoints older than the choice of head are QR-DQN
     state["options"].setdefault("screen", "last")  # ... and than the averaged screen saw the last frame
+    state["options"].setdefault("replay", "uniform")  # ... and than prioritized replay drew uniformly
     # checkpoints older than an option's schedule ran at one value of it throughout
     for key in SCHEDULED_OPTIONS:
         state["progress"].setdefault(key + "_schedule", [[0, state["options"][key]]])
@@ -457,17 +578,21 @@ class Learner:
         The target distribution of (s, a) is G + g^n Z_target(s', a*), a* = argmax_a' Q_target(s', a'),
         with G the n-step return and g^n zero where the n steps reach a terminal step. QR-DQN fits
         its quantiles to it with the quantile Huber loss; C51 projects it onto its atoms and
-        minimises the cross-entropy -sum_i m_i log p_i(s, a).
+        minimises the cross-entropy -sum_i m_i log p_i(s, a). With prioritized replay each
+        transition's loss is weighed by its importance weight, and becomes its new priority.
         """
-        states, actions, returns, discounts, next_states = replay.sample(self.args.batch_size)
+        batch = replay.sample(self.args.batch_size)
         to = lambda a: torch.from_numpy(a).to(self.device)
-        returns, discounts = to(returns)[:, None], to(discounts)[:, None]
+        returns, discounts = to(batch.returns)[:, None], to(batch.discounts)[:, None]
         target_rule, loss_rule = HEAD_RULES[self.args.head]
         with self.autocast():
             with torch.no_grad():
-                target = target_rule(self.target, self.target(to(next_states)).float(), returns, discounts)
-            predicted = self.online(to(states)).float()[torch.arange(len(target), device=self.device), to(actions)]
-        loss = loss_rule(predicted, target)
+                target = target_rule(self.target, self.target(to(batch.next_states)).float(), returns, discounts)
+            predicted = self.online(to(batch.states)).float()[torch.arange(len(target), device=self.device),
+                                                              to(batch.actions)]
+        losses = loss_rule(predicted, target)
+        loss = losses.mean() if batch.weights is None else (to(batch.weights) * losses).mean()
+        replay.update_priorities(batch.where, losses.detach().cpu().numpy())
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
@@ -609,7 +734,7 @@ def train(args):
     # each start gets fresh games: the replay buffer and the games in progress are not saved
     env_seed = args.seed + 1000 * progress["starts"]
     progress["starts"] += 1
-    replay = ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
+    replay = make_replay(args, rng)
     games.start(env_seed)
     stopwatch, window = Stopwatch(progress), LogWindow(progress["step"])
 
@@ -794,6 +919,13 @@ def parse_args(argv):
     add("--num-envs", type=pos, default=NUM_ENVS, help="games played side by side")
     add("--buffer-size", type=pos, default=BUFFER_SIZE, help="replay buffer size in transitions")
     add("--batch-size", type=pos, default=BATCH_SIZE, help="transitions per gradient update")
+    add("--replay", choices=["uniform", "prioritized"], default=REPLAY,
+        help="draw replayed transitions uniformly, or in proportion to their last loss^alpha "
+             "(may be given anew on --resume)")
+    add("--priority-exponent", type=bot_common.non_negative_float, default=PRIORITY_EXPONENT,
+        help="alpha of prioritized replay: 0 draws uniformly")
+    add("--importance-exponent", type=prob, default=IMPORTANCE_EXPONENT,
+        help="beta of prioritized replay: how much of its bias the loss weights undo (1: all)")
     add("--train-every", type=pos, default=TRAIN_EVERY,
         help="environment steps per gradient update (may be given anew on --resume)")
     add("--learning-starts", type=nonneg, default=LEARNING_STARTS, help="steps stored before learning")

@@ -192,6 +192,7 @@ at_least_two_int = _number(int, "a whole number", lambda v: v >= 2, "must be at 
 non_negative_int = _number(int, "a whole number", lambda v: v >= 0, "must be 0 or more")
 seed_int = _number(int, "a whole number", lambda v: 0 <= v < 2**31, "must be between 0 and 2**31-1")
 positive_float = _number(float, "a number", lambda v: 0 < v < float("inf"), "must be a positive number")
+non_negative_float = _number(float, "a number", lambda v: 0 <= v < float("inf"), "must be 0 or more")
 probability = _number(float, "a number", lambda v: 0.0 <= v <= 1.0, "must be between 0 and 1")
 
 

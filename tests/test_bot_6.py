@@ -328,11 +328,12 @@ def test_old_log_rows_get_the_scheduled_values(tmp_path):
         writer.writeheader()
         writer.writerows({**dict.fromkeys(old_fields, ""), "step": step} for step in (100, 200, 300, 400))
     schedules = {"learning_rate": [[0, 1e-4], [200, 2e-5]], "train_every": [[0, 16], [100, 8]],
-                 "screen": [[0, "last"]]}
+                 "screen": [[0, "last"]], "replay": [[0, "uniform"], [300, "prioritized"]]}
     bot_6_train.Run(str(tmp_path), "m").start_logs(300, schedules)
     rows = read_rows(tmp_path / "train_log.csv")
-    assert [(r["step"], float(r["learning_rate"]), int(r["train_every"]), r["screen"]) for r in rows] == [
-        ("100", 1e-4, 16, "last"), ("200", 1e-4, 8, "last"), ("300", 2e-5, 8, "last")]
+    assert [(r["step"], float(r["learning_rate"]), int(r["train_every"]), r["screen"], r["replay"])
+            for r in rows] == [("100", 1e-4, 16, "last", "uniform"), ("200", 1e-4, 8, "last", "uniform"),
+                               ("300", 2e-5, 8, "last", "uniform")]
     assert bot_6_train.scheduled_value([[0, 1e-4], [200, 2e-5], [500, 1e-5]], 501) == 1e-5
 
 
@@ -434,8 +435,19 @@ def test_head_targets_follow_the_greedy_next_action():
     # 0.5 + 0.5 * (+1) = 1 falls on the top atom; the ended game's 0.4 is split 0.6 / 0.4 between 0 and +1
     assert torch.allclose(target, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.6, 0.4]]))
     predicted = torch.randn(2, 3)
-    assert torch.allclose(bot_6_train.categorical_loss(predicted, target),
-                          torch.nn.functional.cross_entropy(predicted, target))
+    assert torch.allclose(bot_6_train.categorical_loss(predicted, target),  # one loss per transition
+                          torch.nn.functional.cross_entropy(predicted, target, reduction="none"))
+
+
+def test_quantile_huber_loss_of_each_transition():
+    """Worked by hand: quantile fractions 1/4 and 3/4, Huber threshold 1; a perfect fit costs 0."""
+    import bot_6_train
+
+    predicted = torch.tensor([[0.0, 1.0], [2.0, 2.0]])
+    target = torch.tensor([[0.5, 3.0], [2.0, 2.0]])
+    # transition 0: quantile 0 (1/4) -> mean(1/4 * 0.125, 1/4 * 2.5); quantile 1 (3/4) -> mean(1/4 * 0.125, 3/4 * 1.5)
+    expected = torch.tensor([(0.03125 + 0.625) / 2 + (0.03125 + 1.125) / 2, 0.0])
+    assert torch.allclose(bot_6_train.quantile_huber_loss(predicted, target), expected)
 
 
 def test_categorical_network_saves_and_loads(tmp_path):
@@ -473,14 +485,18 @@ def test_train_c51_resume_and_play(run, tmp_path):
     first = run("bot_6_train.py", "--out", out, *short, "--head", "c51", "--n-atoms", 21, "--v-max", 5,
                 "--screen", "last")
     assert first.returncode == 0, first.stderr
-    # the head stays; the screen may change, as a network trained on the last frame goes on learning
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--head", "qr", "--screen", "average")
+    # the head stays; the screen and the replay may change, and the network goes on learning
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--head", "qr", "--screen", "average",
+                  "--replay", "prioritized")
     assert resumed.returncode == 0, resumed.stderr
     assert "screen last -> average from step 1600" in resumed.stderr
+    assert "replay uniform -> prioritized from step 1600" in resumed.stderr
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["options"]["head"] == "c51" and state["progress"]["step"] == 2400 and state["progress"]["updates"] > 0
     assert state["progress"]["screen_schedule"] == [[0, "last"], [1600, "average"]]
-    assert [r["screen"] for r in read_rows(out / "train_log.csv")] == ["last"] * 4 + ["average"] * 2
+    assert state["progress"]["replay_schedule"] == [[0, "uniform"], [1600, "prioritized"]]
+    assert [(r["screen"], r["replay"]) for r in read_rows(out / "train_log.csv")] == (
+        [("last", "uniform")] * 4 + [("average", "prioritized")] * 2)
     assert state["online"]["head.weight"].shape == (6 * 21, 512)
     losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
     assert losses and all(0 < loss < np.log(21) + 1 for loss in losses)  # a cross-entropy over 21 atoms
@@ -498,4 +514,5 @@ def test_train_c51_resume_and_play(run, tmp_path):
     torch.save(old, tmp_path / "old.pt")
     old = bot_6_train.load_checkpoint(str(tmp_path / "old.pt"))
     assert old["options"]["head"] == "qr" and old["options"]["screen"] == "last"
-    assert old["progress"]["screen_schedule"] == [[0, "last"]]
+    assert old["options"]["replay"] == "uniform"
+    assert old["progress"]["screen_schedule"] == [[0, "last"]] and old["progress"]["replay_schedule"] == [[0, "uniform"]]

@@ -1,20 +1,27 @@
-"""The replay buffer rebuilds exactly the stacks the network saw, and correct n-step returns."""
+"""The replay buffers rebuild exactly the stacks the network saw, and correct n-step returns;
+prioritized replay draws in proportion to priority, and only what uniform replay could draw."""
 
 import numpy as np
 import pytest
 
 import atari_model
-from bot_6_train import ReplayBuffer
+from bot_6_train import PrioritizedReplayBuffer, ReplayBuffer, SumTree
 
 
-def collect(capacity, steps, n_envs=2, n_step=3, gamma=0.9, seed=0):
+def make_buffer(kind, n_envs, capacity, n_step, gamma, rng):
+    if kind == "prioritized":
+        return PrioritizedReplayBuffer(n_envs, capacity, n_step, gamma, rng, 0.5, 0.5)
+    return ReplayBuffer(n_envs, capacity, n_step, gamma, rng)
+
+
+def collect(capacity, steps, n_envs=2, n_step=3, gamma=0.9, seed=0, kind="uniform"):
     """Fill a buffer from a synthetic stream with known frames, rewards, game ends and lives.
 
     Frame values encode (game, time) so that any mix-up shows; games end by termination or
     (rarely) by truncation; lost lives are terminal for learning, not for the frame stack.
     """
     rng = np.random.default_rng(seed)
-    replay = ReplayBuffer(n_envs, capacity * n_envs, n_step, gamma, np.random.default_rng(seed + 1))
+    replay = make_buffer(kind, n_envs, capacity * n_envs, n_step, gamma, np.random.default_rng(seed + 1))
     stack = atari_model.FrameStack(n_envs)
     history = []  # per step: (stacks, actions, rewards, terminal, boundary)
     frame = lambda: rng.integers(0, 256, size=(n_envs, 84, 84), dtype=np.uint8)
@@ -52,16 +59,22 @@ def expected(history, t, e, n_step, gamma):
     return ret, discount, history[t + n_step][0][e]
 
 
+@pytest.mark.parametrize("kind", ["uniform", "prioritized"])
 @pytest.mark.parametrize("capacity,steps", [(3000, 1500), (400, 1500)])
-def test_stacks_and_returns_match_the_stream(capacity, steps):
+def test_stacks_and_returns_match_the_stream(capacity, steps, kind):
     n_step, gamma = 3, 0.9
-    replay, history = collect(capacity, steps, n_step=n_step, gamma=gamma)
+    replay, history = collect(capacity, steps, n_step=n_step, gamma=gamma, kind=kind)
     oldest_step = steps - replay.size
     # frames are random, so a stack's bytes identify the (step, game) it was recorded at
     where = {history[t][0][e].tobytes(): (t, e) for t in range(oldest_step, steps) for e in range(2)}
     seen = 0
     for _ in range(20):
-        states, actions, returns, discounts, next_states = replay.sample(64)
+        states, actions, returns, discounts, next_states, weights, stored_at = replay.sample(64)
+        if kind == "uniform":
+            assert weights is None
+        else:  # the least likely transition of the batch gets weight 1, the others less
+            assert weights.max() == pytest.approx(1.0) and (weights > 0).all()
+            replay.update_priorities(stored_at, np.random.default_rng(seen).random(64))  # unequal priorities
         for b in range(64):
             t, e = where[states[b].tobytes()]
             assert actions[b] == history[t][1][e]
@@ -81,3 +94,51 @@ def test_frames_are_stored_once():
     per_transition = sum(a.nbytes for a in (replay.frames, replay.actions, replay.rewards,
                                             replay.terminal, replay.first)) / 80_000
     assert per_transition < 7_500
+
+
+def test_sum_tree_draws_in_proportion_to_priority():
+    tree = SumTree(5)
+    tree.set(np.arange(5), np.array([1.0, 0.0, 3.0, 0.5, 0.5]))
+    tree.set(np.array([3, 3]), np.array([2.0, 2.0]))  # an item listed twice
+    assert tree.total() == pytest.approx(6.5)
+    # the running sums are 1, 1, 4, 6, 6.5: item 1 (priority 0) is never found
+    assert list(tree.find(np.array([0.0, 0.99, 1.0, 3.99, 4.0, 5.99, 6.0, 6.49]))) == [0, 0, 2, 2, 3, 3, 4, 4]
+    draws = tree.find(np.random.default_rng(0).random(40_000) * tree.total())
+    frequencies = np.bincount(draws, minlength=5) / len(draws)
+    np.testing.assert_allclose(frequencies, np.array([1.0, 0.0, 3.0, 2.0, 0.5]) / 6.5, atol=0.01)
+
+
+def test_prioritized_replay_draws_only_what_uniform_replay_can():
+    """Every slot with a priority is one that uniform sampling may return, and the other way round."""
+    capacity, n_step = 50, 3
+    uniform, _ = collect(capacity, 130, n_step=n_step, seed=4)
+    prioritized, _ = collect(capacity, 130, n_step=n_step, seed=4, kind="prioritized")
+    full = uniform.size == uniform.capacity
+    assert full and uniform.pos == prioritized.pos
+    reachable = set()
+    for g in range(2):
+        for offset in range(atari_model.STACK - 1, uniform.size - n_step):
+            slot = (uniform.pos + offset) % uniform.capacity
+            if uniform.n_step_returns(np.array([g]), np.array([slot]))[2][0]:
+                reachable.add((g, slot))
+    items = np.arange(2 * uniform.capacity)
+    with_priority = {tuple(divmod(int(i), uniform.capacity)) for i in items[prioritized.priorities.get(items) > 0]}
+    assert with_priority == reachable and len(reachable) > 70
+    drawn = prioritized.sample(64).where
+    assert set(zip(*map(list, drawn))) <= reachable
+
+
+def test_prioritized_replay_follows_the_losses():
+    """A transition with a large loss is drawn far more often, and given a smaller weight."""
+    replay, _ = collect(200, 300, seed=5, kind="prioritized")
+    items = np.flatnonzero(replay.priorities.get(np.arange(2 * replay.capacity)) > 0)
+    where = np.divmod(items, replay.capacity)
+    losses = np.full(len(items), 0.01)
+    losses[0] = 100.0  # priority 10 against 0.1 each for the others (alpha 0.5)
+    replay.update_priorities(where, losses)
+    batch = replay.sample(64)
+    hard = (batch.where[0] == where[0][0]) & (batch.where[1] == where[1][0])
+    share = 10.0 / (10.0 + 0.1 * (len(items) - 1))
+    assert abs(hard.mean() - share) < 2 / 64  # stratified draws: within one of the expected count
+    assert batch.weights[hard].max() == pytest.approx((10.0 / 0.1) ** -0.5, rel=1e-3)
+    assert replay.largest == pytest.approx(10.0, rel=1e-3)  # what new transitions will get
