@@ -159,9 +159,8 @@ class ReplayBuffer:
             alive &= ~ends
         return returns, (alive * self.gamma**self.n_step).astype(np.float32), valid
 
-    def batch(self, games, slots, weights=None):
-        return Batch(self.stacks(games, slots), self.actions[games, slots].astype(np.int64),
-                     *self.n_step_returns(games, slots)[:2],
+    def batch(self, games, slots, returns, discounts, weights=None):
+        return Batch(self.stacks(games, slots), self.actions[games, slots].astype(np.int64), returns, discounts,
                      self.stacks(games, (slots + self.n_step) % self.capacity), weights, (games, slots))
 
     def sample(self, batch_size):
@@ -170,17 +169,17 @@ class ReplayBuffer:
         oldest = self.pos if full else 0
         low = atari_model.STACK - 1 if full else 0  # older slots' stacks may be overwritten
         high = self.size - 1 - self.n_step  # slot i + n must already be written
-        games, slots, found = [], [], 0
+        drawn, found = [], 0  # per draw: games, slots, returns, discounts of the valid transitions
         while found < batch_size:
             g = self.rng.integers(self.n_envs, size=batch_size)
             i = (oldest + self.rng.integers(low, high + 1, size=batch_size)) % self.capacity
-            valid = self.n_step_returns(g, i)[2]
-            games.append(g[valid]); slots.append(i[valid])
+            returns, discounts, valid = self.n_step_returns(g, i)
+            drawn.append((g[valid], i[valid], returns[valid], discounts[valid]))
             found += int(valid.sum())
-        return self.batch(np.concatenate(games)[:batch_size], np.concatenate(slots)[:batch_size])
+        return self.batch(*(np.concatenate(part)[:batch_size] for part in zip(*drawn)))
 
     def update_priorities(self, where, losses):
-        """Uniform replay has no priorities to learn."""
+        """Uniform replay has no priorities to learn (and copies nothing off the device)."""
 
 
 # what a replay buffer hands the learner: the n-step transitions, their importance weights
@@ -244,15 +243,16 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     def add(self, frames, first, actions, rewards, terminal):
         p = self.pos
         super().add(frames, first, actions, rewards, terminal)
-        at = lambda slot: self.items(self.every_game, np.full(self.n_envs, slot % self.capacity))
-        unusable = [at(p)]  # the new slot's n steps are still to come
+        at = lambda slot: np.full(self.n_envs, slot % self.capacity)
+        slots, priorities = [at(p)], [np.zeros(self.n_envs)]  # the new slot's n steps are still to come
         if self.size == self.capacity:  # this stack now reaches into the frame just written
-            unusable.append(at(p + atari_model.STACK - 1))
-        self.priorities.set(np.concatenate(unusable), 0.0)
+            slots.append(at(p + atari_model.STACK - 1))
+            priorities.append(np.zeros(self.n_envs))
         if self.size > self.n_step:  # the slot n steps back now has all its rewards
-            slots = np.full(self.n_envs, (p - self.n_step) % self.capacity)
-            valid = self.n_step_returns(self.every_game, slots)[2]
-            self.priorities.set(self.items(self.every_game, slots), np.where(valid, self.largest, 0.0))
+            slots.append(at(p - self.n_step))
+            priorities.append(np.where(self.n_step_returns(self.every_game, slots[-1])[2], self.largest, 0.0))
+        games = np.tile(self.every_game, len(slots))
+        self.priorities.set(self.items(games, np.concatenate(slots)), np.concatenate(priorities))
 
     def can_sample(self):
         return self.priorities.total() > 0
@@ -270,11 +270,13 @@ class PrioritizedReplayBuffer(ReplayBuffer):
             chosen = self.priorities.get(items)
         weights = (chosen / chosen.min()) ** -self.beta
         games, slots = np.divmod(items, self.capacity)
-        return self.batch(games, slots, weights.astype(np.float32))
+        return self.batch(games, slots, *self.n_step_returns(games, slots)[:2], weights.astype(np.float32))
 
     def update_priorities(self, where, losses):
         """Each replayed transition's new priority: its loss^alpha (a little above zero, so that
-        it can be drawn again)."""
+        it can be drawn again). losses: an array, or a tensor on any device."""
+        if isinstance(losses, torch.Tensor):
+            losses = losses.cpu().numpy()
         priorities = (np.asarray(losses, dtype=np.float64) + 1e-6) ** self.alpha
         self.largest = max(self.largest, float(priorities.max()))
         self.priorities.set(self.items(*where), priorities)
@@ -592,7 +594,7 @@ class Learner:
                                                               to(batch.actions)]
         losses = loss_rule(predicted, target)
         loss = losses.mean() if batch.weights is None else (to(batch.weights) * losses).mean()
-        replay.update_priorities(batch.where, losses.detach().cpu().numpy())
+        replay.update_priorities(batch.where, losses.detach())
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
