@@ -143,9 +143,13 @@ class QNetwork(nn.Module):
 
     def q_values(self, frames):
         """Q(s, a), [B, A]: the mean of the quantiles, or the expected return of the categorical head."""
+        return self.expected_returns(self.forward(frames))
+
+    def expected_returns(self, outputs):
+        """Q(s, a), [B, A], from the network's outputs [B, A, N]."""
         if self.categorical:
-            return self.forward(frames).float().softmax(dim=2) @ self.support
-        return self.forward(frames).mean(dim=2)
+            return outputs.float().softmax(dim=2) @ self.support
+        return outputs.mean(dim=2)
 
     def config(self):
         """What rebuilds the network: QNetwork(**config())."""

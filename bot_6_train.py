@@ -8,7 +8,9 @@ copy that computes the labels, refreshed every TARGET_UPDATE updates). On top of
   each action, trained with the quantile Huber loss, Q(s, a) their mean; C51 predicts the
   probabilities of N fixed returns from -V_MAX to V_MAX, trained by cross-entropy against the
   target distribution projected onto those returns, Q(s, a) the expected return;
-* n-step returns: G = r_t + g r_{t+1} + ... + g^{n-1} r_{t+n-1} + g^n max_a Q_target(s_{t+n}, a);
+* n-step returns: G = r_t + g r_{t+1} + ... + g^{n-1} r_{t+n-1} + g^n Q_target(s_{t+n}, a*), with
+  a* = argmax_a Q_target(s_{t+n}, a), or (`--double-q on`, Double DQN) argmax_a Q_online(s_{t+n}, a):
+  the target network then only values the action, so that its errors are not also what picks it;
 * a lost life ends the return for learning (no bootstrap), though the game goes on; the game
   score that is logged is the raw one, the rewards used for learning are clipped to -1, 0, +1;
 * bootstrapping stops on termination only: transitions whose n steps cross a truncation are
@@ -61,6 +63,7 @@ N_QUANTILES = 50  # QR-DQN: quantiles of the return distribution per action
 N_ATOMS = 51  # C51: fixed returns (atoms) per action ...
 V_MAX = 10.0  # ... evenly spaced from -V_MAX to V_MAX (the clipped rewards keep returns within)
 TARGET_UPDATE = 1000  # gradient updates between copies of the online network into the target
+DOUBLE_Q = "off"  # "on": the online network picks the next action a*, the target network values it
 EPSILON_START, EPSILON_END = 1.0, 0.01  # exploration: probability of a random action ...
 EPSILON_STEPS = 250_000  # ... decayed linearly over this many environment steps
 MAX_GRAD_NORM = 10.0  # gradient clipping
@@ -77,7 +80,7 @@ MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NA
 RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size", "replay", "priority_exponent",
                "importance_exponent", "train_every", "learning_starts",
                "learning_rate", "adam_eps", "gamma", "n_step", "head", "n_quantiles", "n_atoms", "v_max",
-               "target_update",
+               "target_update", "double_q",
                "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
                "eval_games", "eval_max_steps", "log_every", "model_name")
 # Options that only decide what is logged and measured: on --resume, a value given on the
@@ -86,15 +89,18 @@ ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
 # Options that steer learning but may be given anew on --resume, to change the learning rate or
 # the replay ratio of a run that has stopped improving: each change is a point [step, value] of
 # the option's schedule (`learning_rate_schedule`, ...), kept in the checkpoint and the model
-# card, and every row of train_log.csv says the values in use. --screen and --replay too: a
-# network trained on the last frame, or with uniform replay, can go on with the other.
+# card, and every row of train_log.csv says the values in use. --screen, --replay and
+# --double-q too: a network trained with one choice can go on with the other.
 # Each key: its name in messages, and how the curve labels a new value (from a CSV string).
 SCHEDULED_OPTIONS = {"learning_rate": ("learning rate", lambda value: f"lr {float(value):g}"),
                      "train_every": ("steps per update", lambda value: f"1 update per {int(value)} steps"),
                      "screen": ("screen", lambda value: f"{value} screen"),
-                     "replay": ("replay", lambda value: f"{value} replay")}
+                     "replay": ("replay", lambda value: f"{value} replay"),
+                     "double_q": ("double Q", lambda value: f"double Q {value}")}
 TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "score_max", "epsilon",
-                "loss", "steps_per_s", "learning_rate", "train_every", "screen", "replay"]
+                "loss", "steps_per_s", "learning_rate", "train_every", "screen", "replay", "double_q"]
+# Run options newer than the first checkpoints, and the value those checkpoints ran with
+OLD_CHECKPOINT_OPTIONS = {"head": "qr", "screen": "last", "replay": "uniform", "double_q": "off"}
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
 PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
 ALGORITHMS = {"qr": "QR-DQN", "c51": "C51"}  # --head: the name in model cards and on the curve
@@ -296,21 +302,21 @@ def quantile_huber_loss(predicted, target):
     return (weight * huber).mean(dim=2).sum(dim=1)
 
 
-def quantile_target(target_net, next_out, returns, discounts):
-    """QR-DQN's target samples [B, N]: G + g^n times the quantiles of a* = argmax_a' mean Z(s', a')."""
-    rows = torch.arange(len(next_out), device=next_out.device)
-    best = next_out.mean(dim=2).argmax(dim=1)
-    return returns + discounts * next_out[rows, best]
+def of_action(outputs, actions):
+    """Each row's outputs [B, N] for its action, from [B, A, N]."""
+    return outputs.take_along_dim(actions[:, None, None], dim=1).squeeze(1)
 
 
-def categorical_target(target_net, next_out, returns, discounts):
-    """C51's target probabilities [B, N]: the distribution of a* = argmax_a' E Z(s', a'), its
-    atoms moved to G + g^n z_i, projected back onto the atoms."""
-    rows = torch.arange(len(next_out), device=next_out.device)
-    next_probabilities = next_out.softmax(dim=2)
-    best = (next_probabilities @ target_net.support).argmax(dim=1)
+def quantile_target(target_net, next_out, next_actions, returns, discounts):
+    """QR-DQN's target samples [B, N]: G + g^n times the target network's quantiles of a*."""
+    return returns + discounts * of_action(next_out, next_actions)
+
+
+def categorical_target(target_net, next_out, next_actions, returns, discounts):
+    """C51's target probabilities [B, N]: the target network's distribution of a*, its atoms
+    moved to G + g^n z_i, projected back onto the atoms."""
     return categorical_projection(returns + discounts * target_net.support,
-                                  next_probabilities[rows, best], target_net.v_max)
+                                  of_action(next_out, next_actions).softmax(dim=1), target_net.v_max)
 
 
 def categorical_loss(predicted, target):
@@ -528,9 +534,8 @@ def load_checkpoint(path):
     except Exception as error:  # torch raises many kinds for a damaged file
         raise bot_common.UserError(f"--resume: {path} is not a readable checkpoint ({str(error).splitlines()[0][:80]}); "
                          "start a new run in another --out") from None
-    state["options"].setdefault("head", "qr")  # checkpoints older than the choice of head are QR-DQN
-    state["options"].setdefault("screen", "last")  # ... and than the averaged screen saw the last frame
-    state["options"].setdefault("replay", "uniform")  # ... and than prioritized replay drew uniformly
+    for key, value in OLD_CHECKPOINT_OPTIONS.items():
+        state["options"].setdefault(key, value)
     # checkpoints older than an option's schedule ran at one value of it throughout
     for key in SCHEDULED_OPTIONS:
         state["progress"].setdefault(key + "_schedule", [[0, state["options"][key]]])
@@ -577,7 +582,8 @@ class Learner:
     def learn(self, replay):
         """One gradient step on a replayed n-step batch; return the loss.
 
-        The target distribution of (s, a) is G + g^n Z_target(s', a*), a* = argmax_a' Q_target(s', a'),
+        The target distribution of (s, a) is G + g^n Z_target(s', a*), a* = argmax_a' Q_target(s', a')
+        (Double DQN: argmax_a' Q_online(s', a')),
         with G the n-step return and g^n zero where the n steps reach a terminal step. QR-DQN fits
         its quantiles to it with the quantile Huber loss; C51 projects it onto its atoms and
         minimises the cross-entropy -sum_i m_i log p_i(s, a). With prioritized replay each
@@ -589,9 +595,11 @@ class Learner:
         target_rule, loss_rule = HEAD_RULES[self.args.head]
         with self.autocast():
             with torch.no_grad():
-                target = target_rule(self.target, self.target(to(batch.next_states)).float(), returns, discounts)
-            predicted = self.online(to(batch.states)).float()[torch.arange(len(target), device=self.device),
-                                                              to(batch.actions)]
+                next_states = to(batch.next_states)
+                next_out = self.target(next_states).float()
+                target = target_rule(self.target, next_out, self.next_actions(next_states, next_out),
+                                     returns, discounts)
+            predicted = of_action(self.online(to(batch.states)).float(), to(batch.actions))
         losses = loss_rule(predicted, target)
         loss = losses.mean() if batch.weights is None else (to(batch.weights) * losses).mean()
         replay.update_priorities(batch.where, losses.detach())
@@ -603,6 +611,12 @@ class Learner:
         if self.updates % self.args.target_update == 0:
             self.target.load_state_dict(self.online.state_dict())
         return loss.item()
+
+    def next_actions(self, next_states, next_out):
+        """a* of each next state: the target network's greedy action, or with --double-q on the online one's."""
+        if self.args.double_q == "on":
+            return self.online.q_values(next_states).argmax(dim=1)
+        return self.target.expected_returns(next_out).argmax(dim=1)
 
     def autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.bf16)
@@ -942,6 +956,9 @@ def parse_args(argv):
     add("--n-atoms", type=bot_common.at_least_two_int, default=N_ATOMS, help="atoms per action (c51), at least 2")
     add("--v-max", type=posf, default=V_MAX, help="the atoms span -V_MAX to V_MAX (c51)")
     add("--target-update", type=pos, default=TARGET_UPDATE, help="gradient updates between target copies")
+    add("--double-q", choices=["off", "on"], default=DOUBLE_Q,
+        help="on: the online network picks the next action that the target network values (Double DQN; "
+             "may be given anew on --resume)")
     add("--epsilon-start", type=prob, default=EPSILON_START, help="initial exploration probability")
     add("--epsilon-end", type=prob, default=EPSILON_END, help="final exploration probability")
     add("--epsilon-steps", type=pos, default=EPSILON_STEPS, help="steps over which exploration decays")

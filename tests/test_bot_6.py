@@ -328,12 +328,13 @@ def test_old_log_rows_get_the_scheduled_values(tmp_path):
         writer.writeheader()
         writer.writerows({**dict.fromkeys(old_fields, ""), "step": step} for step in (100, 200, 300, 400))
     schedules = {"learning_rate": [[0, 1e-4], [200, 2e-5]], "train_every": [[0, 16], [100, 8]],
-                 "screen": [[0, "last"]], "replay": [[0, "uniform"], [300, "prioritized"]]}
+                 "screen": [[0, "last"]], "replay": [[0, "uniform"], [300, "prioritized"]],
+                 "double_q": [[0, "off"], [100, "on"]]}
     bot_6_train.Run(str(tmp_path), "m").start_logs(300, schedules)
     rows = read_rows(tmp_path / "train_log.csv")
-    assert [(r["step"], float(r["learning_rate"]), int(r["train_every"]), r["screen"], r["replay"])
-            for r in rows] == [("100", 1e-4, 16, "last", "uniform"), ("200", 1e-4, 8, "last", "uniform"),
-                               ("300", 2e-5, 8, "last", "uniform")]
+    assert [(r["step"], float(r["learning_rate"]), int(r["train_every"]), r["screen"], r["replay"], r["double_q"])
+            for r in rows] == [("100", 1e-4, 16, "last", "uniform", "off"), ("200", 1e-4, 8, "last", "uniform", "on"),
+                               ("300", 2e-5, 8, "last", "uniform", "on")]
     assert bot_6_train.scheduled_value([[0, 1e-4], [200, 2e-5], [500, 1e-5]], 501) == 1e-5
 
 
@@ -424,19 +425,48 @@ def test_head_targets_follow_the_greedy_next_action():
     returns, discounts = torch.tensor([[1.0], [2.0]]), torch.tensor([[0.5], [0.0]])  # the second ends
     quantiles = torch.tensor([[[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]],  # action 1 has the higher mean
                               [[9.0, 9.0, 9.0], [0.0, 0.0, 0.0]]])
-    target = bot_6_train.quantile_target(None, quantiles, returns, discounts)
+    network = atari_model.QNetwork(2, n_quantiles=3)
+    greedy = network.expected_returns(quantiles).argmax(dim=1)
+    assert greedy.tolist() == [1, 0]
+    target = bot_6_train.quantile_target(network, quantiles, greedy, returns, discounts)
     assert torch.equal(target, torch.tensor([[2.5, 3.0, 3.5], [2.0, 2.0, 2.0]]))
+    # the rule values whichever action it is given: Double DQN's choice is made elsewhere
+    target = bot_6_train.quantile_target(network, quantiles, torch.tensor([0, 0]), returns, discounts)
+    assert torch.equal(target, torch.tensor([[1.0, 1.5, 2.0], [2.0, 2.0, 2.0]]))
 
     network = atari_model.QNetwork(2, n_atoms=3, v_max=1.0)  # atoms -1, 0, +1
     logits = torch.tensor([[[-50.0, -50.0, 50.0], [50.0, -50.0, -50.0]],  # action 0 returns +1, action 1 -1
                            [[50.0, -50.0, -50.0], [-50.0, 50.0, -50.0]]])  # action 1 returns 0
+    greedy = network.expected_returns(logits).argmax(dim=1)
+    assert greedy.tolist() == [0, 1]
     returns, discounts = torch.tensor([[0.5], [0.4]]), torch.tensor([[0.5], [0.0]])
-    target = bot_6_train.categorical_target(network, logits, returns, discounts)
+    target = bot_6_train.categorical_target(network, logits, greedy, returns, discounts)
     # 0.5 + 0.5 * (+1) = 1 falls on the top atom; the ended game's 0.4 is split 0.6 / 0.4 between 0 and +1
     assert torch.allclose(target, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.6, 0.4]]))
     predicted = torch.randn(2, 3)
     assert torch.allclose(bot_6_train.categorical_loss(predicted, target),  # one loss per transition
                           torch.nn.functional.cross_entropy(predicted, target, reduction="none"))
+
+
+def test_double_q_lets_the_online_network_pick_the_next_action():
+    """--double-q on: a* = argmax Q_online(s'), valued by the target network; off: argmax Q_target(s')."""
+    import bot_6_train
+
+    torch.manual_seed(0)
+    args = bot_6_train.parse_args(["--n-quantiles", "5"])
+    args.bf16 = False
+    learner = bot_6_train.Learner(6, args, torch.device("cpu"))
+    torch.manual_seed(1)
+    learner.target.load_state_dict(atari_model.QNetwork(6, n_quantiles=5).state_dict())  # a target unlike the online
+    next_states = torch.randint(0, 256, (64, 4, 84, 84), dtype=torch.uint8)
+    with torch.no_grad():
+        next_out = learner.target(next_states)
+        by_online = learner.online.q_values(next_states).argmax(dim=1)
+        by_target = next_out.mean(dim=2).argmax(dim=1)
+        assert not torch.equal(by_online, by_target)  # otherwise the test could not tell them apart
+        assert torch.equal(learner.next_actions(next_states, next_out), by_target)
+        args.double_q = "on"
+        assert torch.equal(learner.next_actions(next_states, next_out), by_online)
 
 
 def test_quantile_huber_loss_of_each_transition():
@@ -485,18 +515,20 @@ def test_train_c51_resume_and_play(run, tmp_path):
     first = run("bot_6_train.py", "--out", out, *short, "--head", "c51", "--n-atoms", 21, "--v-max", 5,
                 "--screen", "last")
     assert first.returncode == 0, first.stderr
-    # the head stays; the screen and the replay may change, and the network goes on learning
+    # the head stays; the screen, the replay and the next action's choice may change, and the network goes on learning
     resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--head", "qr", "--screen", "average",
-                  "--replay", "prioritized")
+                  "--replay", "prioritized", "--double-q", "on")
     assert resumed.returncode == 0, resumed.stderr
     assert "screen last -> average from step 1600" in resumed.stderr
     assert "replay uniform -> prioritized from step 1600" in resumed.stderr
+    assert "double Q off -> on from step 1600" in resumed.stderr
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["options"]["head"] == "c51" and state["progress"]["step"] == 2400 and state["progress"]["updates"] > 0
     assert state["progress"]["screen_schedule"] == [[0, "last"], [1600, "average"]]
     assert state["progress"]["replay_schedule"] == [[0, "uniform"], [1600, "prioritized"]]
-    assert [(r["screen"], r["replay"]) for r in read_rows(out / "train_log.csv")] == (
-        [("last", "uniform")] * 4 + [("average", "prioritized")] * 2)
+    assert state["progress"]["double_q_schedule"] == [[0, "off"], [1600, "on"]]
+    assert [(r["screen"], r["replay"], r["double_q"]) for r in read_rows(out / "train_log.csv")] == (
+        [("last", "uniform", "off")] * 4 + [("average", "prioritized", "on")] * 2)
     assert state["online"]["head.weight"].shape == (6 * 21, 512)
     losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
     assert losses and all(0 < loss < np.log(21) + 1 for loss in losses)  # a cross-entropy over 21 atoms
@@ -514,5 +546,5 @@ def test_train_c51_resume_and_play(run, tmp_path):
     torch.save(old, tmp_path / "old.pt")
     old = bot_6_train.load_checkpoint(str(tmp_path / "old.pt"))
     assert old["options"]["head"] == "qr" and old["options"]["screen"] == "last"
-    assert old["options"]["replay"] == "uniform"
+    assert old["options"]["replay"] == "uniform" and old["options"]["double_q"] == "off"
     assert old["progress"]["screen_schedule"] == [[0, "last"]] and old["progress"]["replay_schedule"] == [[0, "uniform"]]
