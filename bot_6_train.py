@@ -468,7 +468,7 @@ def plot_curve(train_log, eval_log, png, title):
     if train:
         by_frames.plot(column(train, "frames", 1e6), column(train, "score_mean"), color="tab:blue", alpha=0.5,
                        linewidth=1, label="training games (epsilon-greedy)")
-        for before, row in zip(train, train[1:]):  # where a resume changed the learning rate or replay ratio
+        for before, row in zip(train, train[1:]):  # where a resume changed a scheduled option
             changes = [label(row[key]) for key, (_, label) in SCHEDULED_OPTIONS.items()
                        if row.get(key) != before.get(key)]
             if changes:
