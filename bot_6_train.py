@@ -307,16 +307,16 @@ def of_action(outputs, actions):
     return outputs.take_along_dim(actions[:, None, None], dim=1).squeeze(1)
 
 
-def quantile_target(target_net, next_out, next_actions, returns, discounts):
-    """QR-DQN's target samples [B, N]: G + g^n times the target network's quantiles of a*."""
-    return returns + discounts * of_action(next_out, next_actions)
+def quantile_target(target_net, next_chosen, returns, discounts):
+    """QR-DQN's target samples [B, N]: G + g^n times the target network's quantiles of a*, `next_chosen`."""
+    return returns + discounts * next_chosen
 
 
-def categorical_target(target_net, next_out, next_actions, returns, discounts):
-    """C51's target probabilities [B, N]: the target network's distribution of a*, its atoms
-    moved to G + g^n z_i, projected back onto the atoms."""
-    return categorical_projection(returns + discounts * target_net.support,
-                                  of_action(next_out, next_actions).softmax(dim=1), target_net.v_max)
+def categorical_target(target_net, next_chosen, returns, discounts):
+    """C51's target probabilities [B, N]: the target network's distribution of a* (from its logits
+    `next_chosen`), its atoms moved to G + g^n z_i, projected back onto the atoms."""
+    return categorical_projection(returns + discounts * target_net.support, next_chosen.softmax(dim=1),
+                                  target_net.v_max)
 
 
 def categorical_loss(predicted, target):
@@ -597,8 +597,8 @@ class Learner:
             with torch.no_grad():
                 next_states = to(batch.next_states)
                 next_out = self.target(next_states).float()
-                target = target_rule(self.target, next_out, self.next_actions(next_states, next_out),
-                                     returns, discounts)
+                next_chosen = of_action(next_out, self.next_actions(next_states, next_out))
+                target = target_rule(self.target, next_chosen, returns, discounts)
             predicted = of_action(self.online(to(batch.states)).float(), to(batch.actions))
         losses = loss_rule(predicted, target)
         loss = losses.mean() if batch.weights is None else (to(batch.weights) * losses).mean()

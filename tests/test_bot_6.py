@@ -428,10 +428,11 @@ def test_head_targets_follow_the_greedy_next_action():
     network = atari_model.QNetwork(2, n_quantiles=3)
     greedy = network.expected_returns(quantiles).argmax(dim=1)
     assert greedy.tolist() == [1, 0]
-    target = bot_6_train.quantile_target(network, quantiles, greedy, returns, discounts)
+    target = bot_6_train.quantile_target(network, bot_6_train.of_action(quantiles, greedy), returns, discounts)
     assert torch.equal(target, torch.tensor([[2.5, 3.0, 3.5], [2.0, 2.0, 2.0]]))
     # the rule values whichever action it is given: Double DQN's choice is made elsewhere
-    target = bot_6_train.quantile_target(network, quantiles, torch.tensor([0, 0]), returns, discounts)
+    target = bot_6_train.quantile_target(network, bot_6_train.of_action(quantiles, torch.tensor([0, 0])), returns,
+                                         discounts)
     assert torch.equal(target, torch.tensor([[1.0, 1.5, 2.0], [2.0, 2.0, 2.0]]))
 
     network = atari_model.QNetwork(2, n_atoms=3, v_max=1.0)  # atoms -1, 0, +1
@@ -440,7 +441,7 @@ def test_head_targets_follow_the_greedy_next_action():
     greedy = network.expected_returns(logits).argmax(dim=1)
     assert greedy.tolist() == [0, 1]
     returns, discounts = torch.tensor([[0.5], [0.4]]), torch.tensor([[0.5], [0.0]])
-    target = bot_6_train.categorical_target(network, logits, greedy, returns, discounts)
+    target = bot_6_train.categorical_target(network, bot_6_train.of_action(logits, greedy), returns, discounts)
     # 0.5 + 0.5 * (+1) = 1 falls on the top atom; the ended game's 0.4 is split 0.6 / 0.4 between 0 and +1
     assert torch.allclose(target, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.6, 0.4]]))
     predicted = torch.randn(2, 3)
