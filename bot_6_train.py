@@ -54,6 +54,7 @@ PRIORITY_EXPONENT = 0.5  # prioritized: P(i) in proportion to loss_i^alpha (0: u
 IMPORTANCE_EXPONENT = 0.5  # ... and each loss weighed by P(i)^-beta (1: unbiased), as in Dopamine's Rainbow
 TRAIN_EVERY = 16  # environment steps per gradient update: each transition is replayed 4 times
 LEARNING_STARTS = 20_000  # environment steps stored (after each start or resume) before learning
+REFILL = None  # on --resume: steps stored in the emptied replay buffer before learning (None: LEARNING_STARTS)
 LEARNING_RATE = 1e-4  # Adam
 ADAM_EPS = 0.01 / 64  # Adam's epsilon as in the QR-DQN paper: 0.01 / batch size
 GAMMA = 0.99  # discount factor
@@ -714,10 +715,12 @@ def train(args):
     """Train a QR-DQN on args.env; return the path of the best model.
 
     Order of steps: (1) seed and build everything, or restore it all from the checkpoint;
-    (2) each vector step: act epsilon-greedily, step the games, store the transition, update
-    the network every TRAIN_EVERY steps (and the target network every TARGET_UPDATE updates);
+    (2) each vector step: act epsilon-greedily, step the games, store the transition; once the
+    buffer holds LEARNING_STARTS new transitions (--refill on a resume), update the network every
+    TRAIN_EVERY steps (and the target network every TARGET_UPDATE updates);
     (3) every LOG_EVERY steps a CSV row, every EVAL_EVERY steps an evaluation on the play
-    environment (the best model is kept), every CHECKPOINT_MINUTES a checkpoint;
+    environment (the best model is kept; none of a network already evaluated), every
+    CHECKPOINT_MINUTES a checkpoint;
     (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint.
     """
     run = Run(args.out, args.model_name)
@@ -726,16 +729,23 @@ def train(args):
     torch.set_num_threads(args.threads)
 
     # (1) build, or restore
+    if args.refill is not None and not args.resume:
+        raise bot_common.UserError("--refill is for --resume: a new run stores --learning-starts steps "
+                                   "before learning")
     state = load_checkpoint(run.checkpoint) if args.resume else None
     if state is not None:
         restore_options(args, state)
+        if (args.refill or 0) > args.buffer_size:
+            raise bot_common.UserError(f"--refill {args.refill}: the run's replay buffer holds {args.buffer_size} "
+                                       "transitions; ask for that many or fewer")
     elif os.path.exists(run.checkpoint):
         raise bot_common.UserError(f"{run.checkpoint} exists: continue that run with --resume, or pick another --out")
     rng = bot_common.seed_everything(args.seed)
     games = TrainingGames(args.env, args.num_envs, args.screen)
     learner = Learner(games.n_actions, args, device)
     progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0, "best_eval": -1.0,
-                "evals": 0, **{key + "_schedule": [[0, getattr(args, key)]] for key in SCHEDULED_OPTIONS}}
+                "evals": 0, "evaluated_updates": -1,  # learner.updates at the last evaluation
+                **{key + "_schedule": [[0, getattr(args, key)]] for key in SCHEDULED_OPTIONS}}
     if state is not None:
         progress.update(state["progress"])
         learner.load_state_dict(state, progress["updates"])
@@ -751,6 +761,9 @@ def train(args):
     env_seed = args.seed + 1000 * progress["starts"]
     progress["starts"] += 1
     replay = make_replay(args, rng)
+    # learning waits for this many new transitions, never more than the buffer holds
+    fill = args.learning_starts if state is None else max(args.learning_starts, args.refill or 0)
+    fill = min(fill, replay.capacity * args.num_envs)
     games.start(env_seed)
     stopwatch, window = Stopwatch(progress), LogWindow(progress["step"])
 
@@ -778,7 +791,7 @@ def train(args):
             progress["frames"] += frames_played
             progress["step"] += args.num_envs
             bar.update(args.num_envs)
-            if replay.size * args.num_envs >= args.learning_starts and replay.can_sample():
+            if replay.size * args.num_envs >= fill and replay.can_sample():
                 # one update per TRAIN_EVERY steps, whatever the number of games
                 for _ in range(crossed(progress["step"], args.num_envs, args.train_every)):
                     window.losses.append(learner.learn(replay))
@@ -789,8 +802,11 @@ def train(args):
                 if row["score_mean"] != "":
                     bar.set_postfix(score=row["score_mean"], refresh=False)
                 run.append(run.train_log, TRAIN_FIELDS, row)
-            if crossed(progress["step"], args.num_envs, args.eval_every):
+            # while the buffer refills the network stays as it was: evaluated once, not again
+            unchanged = learner.updates == progress["evaluated_updates"]
+            if crossed(progress["step"], args.num_envs, args.eval_every) and not unchanged:
                 evaluate(learner.online, args, progress, run, stopwatch, device)
+                progress["evaluated_updates"] = learner.updates
             if time.time() - last_checkpoint > args.checkpoint_minutes * 60:
                 checkpoint()
                 last_checkpoint = time.time()
@@ -945,6 +961,10 @@ def parse_args(argv):
     add("--train-every", type=pos, default=TRAIN_EVERY,
         help="environment steps per gradient update (may be given anew on --resume)")
     add("--learning-starts", type=nonneg, default=LEARNING_STARTS, help="steps stored before learning")
+    add("--refill", type=nonneg, default=REFILL,
+        help="on --resume: steps stored in the emptied replay buffer before learning goes on, at most "
+             "--buffer-size (default: the run's --learning-starts); more spares the network its first "
+             "updates on a small buffer of its newest games")
     add("--learning-rate", type=posf, default=LEARNING_RATE,
         help="Adam's learning rate (may be given anew on --resume)")
     add("--adam-eps", type=posf, default=ADAM_EPS, help="Adam's epsilon")

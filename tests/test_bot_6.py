@@ -300,6 +300,31 @@ def test_training_is_deterministic(run, tmp_path):
     assert all(torch.equal(state_a["online"][k], state_b["online"][k]) for k in state_a["online"])
 
 
+def test_resume_refills_the_buffer_before_learning(run, tmp_path):
+    """--refill: a resumed run stores that many steps before its first update, and skips the
+    evaluations of the network it began with; it is refused without --resume or beyond the buffer."""
+    out, tiny = tmp_path / "run", [str(v) for v in TINY]
+    tiny[tiny.index("--eval-every") + 1] = "800"
+    tiny[tiny.index("--steps") + 1] = "1600"
+    first = run("bot_6_train.py", "--out", out, *tiny)
+    assert first.returncode == 0, first.stderr
+    updates = torch.load(out / "checkpoint.pt", weights_only=True)["progress"]["updates"]
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 1200)
+    assert resumed.returncode == 0, resumed.stderr
+    rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
+    # learning goes on from the step that stores the 1200th transition, step 2800
+    assert [s for s in rows if s > 1600 and not rows[s]["loss"]] == [2000, 2400]
+    assert rows[1600]["loss"] and rows[2800]["loss"] and rows[3200]["loss"]
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["progress"]["updates"] > updates and state["progress"]["step"] == 3200
+    assert [int(r["step"]) for r in read_rows(out / "eval_log.csv")] == [800, 1600, 3200]  # not 2400
+    for args, message in ((["--resume", "--refill", 4001, "--steps", 4000], "holds 4000 transitions"),
+                          (["--refill", 10], "--refill is for --resume")):
+        refused = run("bot_6_train.py", "--out", out, *args)
+        assert refused.returncode == 1 and "Traceback" not in refused.stderr
+        assert message in refused.stderr.strip().splitlines()[-1]
+
+
 def test_resume_keeps_the_run_options():
     """On --resume the checkpoint's options win, except the adjustable ones given anew."""
     import bot_6_train
