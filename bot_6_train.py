@@ -962,9 +962,9 @@ def parse_args(argv):
         help="environment steps per gradient update (may be given anew on --resume)")
     add("--learning-starts", type=nonneg, default=LEARNING_STARTS, help="steps stored before learning")
     add("--refill", type=nonneg, default=REFILL,
-        help="on --resume: steps stored in the emptied replay buffer before learning goes on, at most "
-             "--buffer-size (default: the run's --learning-starts); more spares the network its first "
-             "updates on a small buffer of its newest games")
+        help="on --resume: steps stored in the emptied replay buffer before learning goes on, from the "
+             "run's --learning-starts (none given) up to --buffer-size; more spares the network its "
+             "first updates on a small buffer of its newest games")
     add("--learning-rate", type=posf, default=LEARNING_RATE,
         help="Adam's learning rate (may be given anew on --resume)")
     add("--adam-eps", type=posf, default=ADAM_EPS, help="Adam's epsilon")
