@@ -761,9 +761,8 @@ def train(args):
     env_seed = args.seed + 1000 * progress["starts"]
     progress["starts"] += 1
     replay = make_replay(args, rng)
-    # learning waits for this many new transitions, never more than the buffer holds
-    fill = args.learning_starts if state is None else max(args.learning_starts, args.refill or 0)
-    fill = min(fill, replay.capacity * args.num_envs)
+    # learning waits for this many new transitions (--refill is None on a new run), never more than the buffer holds
+    fill = min(max(args.learning_starts, args.refill or 0), replay.capacity * args.num_envs)
     games.start(env_seed)
     stopwatch, window = Stopwatch(progress), LogWindow(progress["step"])
 
@@ -803,8 +802,8 @@ def train(args):
                     bar.set_postfix(score=row["score_mean"], refresh=False)
                 run.append(run.train_log, TRAIN_FIELDS, row)
             # while the buffer refills the network stays as it was: evaluated once, not again
-            unchanged = learner.updates == progress["evaluated_updates"]
-            if crossed(progress["step"], args.num_envs, args.eval_every) and not unchanged:
+            if (crossed(progress["step"], args.num_envs, args.eval_every)
+                    and learner.updates != progress["evaluated_updates"]):
                 evaluate(learner.online, args, progress, run, stopwatch, device)
                 progress["evaluated_updates"] = learner.updates
             if time.time() - last_checkpoint > args.checkpoint_minutes * 60:
