@@ -84,9 +84,10 @@ RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size",
                "target_update", "double_q",
                "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm", "eval_every",
                "eval_games", "eval_max_steps", "log_every", "model_name")
-# Options that only decide what is logged and measured: on --resume, a value given on the
-# command line replaces the checkpoint's (learning goes on exactly as before).
-ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every")
+# Options that only decide what is logged, measured and written: on --resume, a value given on
+# the command line replaces the checkpoint's (learning goes on exactly as before). A new
+# --model-name keeps a shipped model apart from the run's later best networks.
+ADJUSTABLE_OPTIONS = ("eval_every", "eval_games", "eval_max_steps", "log_every", "model_name")
 # Options that steer learning but may be given anew on --resume, to change the learning rate or
 # the replay ratio of a run that has stopped improving: each change is a point [step, value] of
 # the option's schedule (`learning_rate_schedule`, ...), kept in the checkpoint and the model
@@ -735,6 +736,7 @@ def train(args):
     state = load_checkpoint(run.checkpoint) if args.resume else None
     if state is not None:
         restore_options(args, state)
+        run = Run(args.out, args.model_name)  # the run's own model name, unless given anew
         if (args.refill or 0) > args.buffer_size:
             raise bot_common.UserError(f"--refill {args.refill}: the run's replay buffer holds {args.buffer_size} "
                                        "transitions; ask for that many or fewer")
@@ -946,7 +948,9 @@ def parse_args(argv):
     add("--screen", choices=sorted(atari_model.SCREENS), default=atari_model.SCREEN,
         help="what the network sees of each step: the average of the last two emulator frames, or the "
              "last one (may be given anew on --resume)")
-    add("--model-name", default=MODEL_NAME, help="file name (without .safetensors) of the best model")
+    add("--model-name", default=MODEL_NAME,
+        help="file name (without .safetensors) of the best model; may be given anew on --resume, the "
+             "new file then written by the first evaluation and by every one that beats the run's best")
     add("--num-envs", type=pos, default=NUM_ENVS, help="games played side by side")
     add("--buffer-size", type=pos, default=BUFFER_SIZE, help="replay buffer size in transitions")
     add("--batch-size", type=pos, default=BATCH_SIZE, help="transitions per gradient update")

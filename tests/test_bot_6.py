@@ -309,8 +309,14 @@ def test_resume_refills_the_buffer_before_learning(run, tmp_path):
     first = run("bot_6_train.py", "--out", out, *tiny)
     assert first.returncode == 0, first.stderr
     updates = torch.load(out / "checkpoint.pt", weights_only=True)["progress"]["updates"]
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 1200)
+    shipped = (out / "SpaceInvaders-v0.safetensors").read_bytes()
+    # a new --model-name keeps the first start's best apart from the resumed run's
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 1200,
+                  "--model-name", "later")
     assert resumed.returncode == 0, resumed.stderr
+    assert resumed.stdout.startswith(f"best model: {out / 'later.safetensors'}")
+    assert (out / "SpaceInvaders-v0.safetensors").read_bytes() == shipped
+    assert atari_model.read_card(str(out / "later.safetensors"))["trained_steps"] == 3200
     rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
     # learning goes on from the step that stores the 1200th transition, step 2800
     assert [s for s in rows if s > 1600 and not rows[s]["loss"]] == [2000, 2400]
@@ -318,6 +324,10 @@ def test_resume_refills_the_buffer_before_learning(run, tmp_path):
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["progress"]["updates"] > updates and state["progress"]["step"] == 3200
     assert [int(r["step"]) for r in read_rows(out / "eval_log.csv")] == [800, 1600, 3200]  # not 2400
+    assert state["options"]["model_name"] == "later"
+    again = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--refill", 400)  # the name stays
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.startswith(f"best model: {out / 'later.safetensors'}")
     for args, message in ((["--resume", "--refill", 4001, "--steps", 4000], "holds 4000 transitions"),
                           (["--refill", 10], "--refill is for --resume")):
         refused = run("bot_6_train.py", "--out", out, *args)
@@ -332,15 +342,17 @@ def test_resume_keeps_the_run_options():
     saved = vars(bot_6_train.parse_args(["--eval-games", "8", "--learning-rate", "0.001", "--gamma", "0.9"])).copy()
     state = {"options": {k: saved[k] for k in bot_6_train.RUN_OPTIONS}}
     args = bot_6_train.parse_args(["--eval-games", "32", "--learning-rate", "0.5", "--train-every", "4",
-                                   "--batch-size", "7"])
-    assert args.explicit == {"eval_games", "learning_rate", "train_every"}
+                                   "--batch-size", "7", "--model-name", "best-since"])
+    assert args.explicit == {"eval_games", "learning_rate", "train_every", "model_name"}
     bot_6_train.restore_options(args, state)
     assert (args.eval_games, args.learning_rate, args.train_every) == (32, 0.5, 4)
+    assert args.model_name == "best-since"  # the shipped model's file stays as it is
     assert args.batch_size == bot_6_train.BATCH_SIZE  # a run option: the checkpoint's, whatever is given
     args = bot_6_train.parse_args([])  # not given: the checkpoint's value, not the default
     bot_6_train.restore_options(args, state)
     assert (args.eval_games, args.learning_rate, args.gamma) == (8, 0.001, 0.9)
     assert args.eval_every == bot_6_train.EVAL_EVERY
+    assert args.model_name == bot_6_train.MODEL_NAME
 
 
 def test_old_log_rows_get_the_scheduled_values(tmp_path):
