@@ -401,16 +401,19 @@ def hardware():
 class Run:
     """The files of one training run in --out: checkpoint, logs, curve, best model, evaluated networks."""
 
-    def __init__(self, out, model_name):
+    def __init__(self, out):
         self.out = out
         self.checkpoint = os.path.join(out, "checkpoint.pt")
         self.train_log = os.path.join(out, "train_log.csv")
         self.eval_log = os.path.join(out, "eval_log.csv")
         self.curve = os.path.join(out, "learning_curve.png")
-        self.model = os.path.join(out, model_name + ".safetensors")
         self.evaluated_dir = os.path.join(out, "evaluated")
         self.last = os.path.join(out, "last.safetensors")  # written by --export
         self.average = os.path.join(out, "average.safetensors")  # written by --average
+
+    def best_model(self, model_name):
+        """Where the best network is kept: --model-name, which a resumed run reads from its checkpoint."""
+        return os.path.join(self.out, model_name + ".safetensors")
 
     def evaluated(self, step):
         """Where the network evaluated at `step` is kept."""
@@ -724,7 +727,7 @@ def train(args):
     CHECKPOINT_MINUTES a checkpoint;
     (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint.
     """
-    run = Run(args.out, args.model_name)
+    run = Run(args.out)
     device = atari_model.pick_device(args.device)
     args.bf16 = use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
@@ -736,7 +739,6 @@ def train(args):
     state = load_checkpoint(run.checkpoint) if args.resume else None
     if state is not None:
         restore_options(args, state)
-        run = Run(args.out, args.model_name)  # the run's own model name, unless given anew
         if (args.refill or 0) > args.buffer_size:
             raise bot_common.UserError(f"--refill {args.refill}: the run's replay buffer holds {args.buffer_size} "
                                        "transitions; ask for that many or fewer")
@@ -822,9 +824,10 @@ def train(args):
             signal.signal(s, h)
     if stopping:
         raise KeyboardInterrupt(progress["step"])
-    if not os.path.exists(run.model):  # a run too short to reach an evaluation still leaves a model
+    model = run.best_model(args.model_name)
+    if not os.path.exists(model):  # a run too short to reach an evaluation still leaves a model
         evaluate(learner.online, args, progress, run, stopwatch, device)
-    return run.model
+    return model
 
 
 def head_arguments(args):
@@ -845,7 +848,7 @@ def model_card(args, progress, hours):
 
 def export_last(args):
     """Write the checkpoint's online network as DIR/last.safetensors (with its card); return the path."""
-    run = Run(args.out, args.model_name)
+    run = Run(args.out)
     state = load_checkpoint(run.checkpoint)
     restore_options(args, state, renew=False)  # the card tells how the checkpoint was trained
     args.bf16 = use_bf16(args.precision, atari_model.pick_device(args.device))
@@ -866,7 +869,7 @@ def export_average(args):
     mean is a network too, and often a steadier player than any one of them (weight averaging,
     as in stochastic weight averaging); its card is the newest network's, plus what was averaged.
     """
-    run = Run(args.out, args.model_name)
+    run = Run(args.out)
     folder, kept = run.evaluated_dir, run.evaluated_networks()
     if len(kept) < args.average:
         raise bot_common.UserError(f"--average {args.average}: {folder} holds {len(kept)} "
@@ -902,7 +905,8 @@ def evaluate(online, args, progress, run, stopwatch, device):
         "step": progress["step"], "frames": progress["frames"], "hours": round(hours, 4),
         "games": len(scores), "score_mean": round(mean, 1), "score_std": round(summary["std"], 1),
         "score_min": summary["min"], "score_max": summary["max"]})
-    is_best = mean > progress["best_eval"] or not os.path.exists(run.model)
+    best = run.best_model(args.model_name)
+    is_best = mean > progress["best_eval"] or not os.path.exists(best)
     progress["best_eval"] = max(mean, progress["best_eval"])  # before the card, which reports it
     print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
           f"(best so far {progress['best_eval']:.1f})", file=sys.stderr, flush=True)
@@ -912,7 +916,7 @@ def evaluate(online, args, progress, run, stopwatch, device):
     kept = run.evaluated(progress["step"])
     atari_model.save_model(online, kept, card)
     if is_best:
-        atari_model.copy_model(kept, run.model)
+        atari_model.copy_model(kept, best)
     run.plot(args)
 
 

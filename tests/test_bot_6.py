@@ -367,7 +367,7 @@ def test_old_log_rows_get_the_scheduled_values(tmp_path):
     schedules = {"learning_rate": [[0, 1e-4], [200, 2e-5]], "train_every": [[0, 16], [100, 8]],
                  "screen": [[0, "last"]], "replay": [[0, "uniform"], [300, "prioritized"]],
                  "double_q": [[0, "off"], [100, "on"]]}
-    bot_6_train.Run(str(tmp_path), "m").start_logs(300, schedules)
+    bot_6_train.Run(str(tmp_path)).start_logs(300, schedules)
     rows = read_rows(tmp_path / "train_log.csv")
     assert [(r["step"], float(r["learning_rate"]), int(r["train_every"]), r["screen"], r["replay"], r["double_q"])
             for r in rows] == [("100", 1e-4, 16, "last", "uniform", "off"), ("200", 1e-4, 8, "last", "uniform", "on"),
