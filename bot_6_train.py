@@ -103,6 +103,7 @@ TRAIN_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_min", "
                 "loss", "steps_per_s", "learning_rate", "train_every", "screen", "replay", "double_q"]
 # Run options newer than the first checkpoints, and the value those checkpoints ran with
 OLD_CHECKPOINT_OPTIONS = {"head": "qr", "screen": "last", "replay": "uniform", "double_q": "off"}
+TRAINED_KEYS = ("step", "frames", "hours")  # progress["trained"]: how far the online network has learned
 EVAL_FIELDS = ["step", "frames", "hours", "games", "score_mean", "score_std", "score_min", "score_max"]
 PUBLISHED_SCORES = ((148, "random agent"), (1669, "human"))  # the DQN papers' tables, drawn on the curve
 ALGORITHMS = {"qr": "QR-DQN", "c51": "C51"}  # --head: the name in model cards and on the curve
@@ -749,9 +750,10 @@ def train(args):
     learner = Learner(games.n_actions, args, device)
     progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0, "best_eval": -1.0,
                 "evals": 0, "evaluated_updates": -1,  # learner.updates at the last evaluation
+                "trained": {"step": 0, "frames": 0, "hours": 0.0},  # the progress at the last update
                 **{key + "_schedule": [[0, getattr(args, key)]] for key in SCHEDULED_OPTIONS}}
     if state is not None:
-        progress.update(state["progress"])
+        progress.update(state["progress"], trained=trained_so_far(state["progress"]))
         learner.load_state_dict(state, progress["updates"])
         rng.bit_generator.state = state["rng_numpy"]
         random.setstate(state["rng_python"])
@@ -796,8 +798,12 @@ def train(args):
             bar.update(args.num_envs)
             if replay.size * args.num_envs >= fill and replay.can_sample():
                 # one update per TRAIN_EVERY steps, whatever the number of games
-                for _ in range(crossed(progress["step"], args.num_envs, args.train_every)):
+                updates = crossed(progress["step"], args.num_envs, args.train_every)
+                for _ in range(updates):
                     window.losses.append(learner.learn(replay))
+                if updates:
+                    progress["trained"] = {"step": progress["step"], "frames": progress["frames"],
+                                           "hours": round(stopwatch.hours(), 4)}
 
             # (3) logs, evaluation, checkpoints
             if crossed(progress["step"], args.num_envs, args.log_every):
@@ -835,14 +841,27 @@ def head_arguments(args):
     return atari_model.head_arguments(args.head, args.n_quantiles, args.n_atoms, args.v_max)
 
 
-def model_card(args, progress, hours):
-    """What the JSON card beside a model says of its training."""
-    return {"env": args.env, "trained_steps": progress["step"], "trained_frames": progress["frames"],
-            "training_hours": round(hours, 3), "hardware": hardware(),
+def trained_so_far(progress):
+    """How far the online network has learned: the progress at its last update (a checkpoint
+    older than that entry gives its own step, frames and hours, true of one written while learning)."""
+    return progress.get("trained") or {key: progress[key] for key in TRAINED_KEYS}
+
+
+def model_card(args, progress):
+    """What the JSON card beside a model says of its training: how far the network had learned
+    (a network evaluated while the buffer refills is the one of the last update, before the
+    start), and the options and schedules it learned with (a value given anew on that start,
+    and never used by it, is left out)."""
+    trained = trained_so_far(progress)
+    schedules = {key + "_schedule": [point for n, point in enumerate(progress[key + "_schedule"])
+                                     if n == 0 or point[0] < trained["step"]] for key in SCHEDULED_OPTIONS}
+    options = {k: getattr(args, k) for k in RUN_OPTIONS}
+    options.update({key: schedules[key + "_schedule"][-1][1] for key in SCHEDULED_OPTIONS})
+    return {"env": args.env, "trained_steps": trained["step"], "trained_frames": trained["frames"],
+            "training_hours": round(trained["hours"], 3), "hardware": hardware(),
             "algorithm": f"{ALGORITHMS[args.head]}, n-step returns, replay buffer, target network",
             "training_precision": "bf16 autocast" if args.bf16 else "fp32",
-            "training_options": {k: getattr(args, k) for k in RUN_OPTIONS},
-            **{key + "_schedule": progress[key + "_schedule"] for key in SCHEDULED_OPTIONS},
+            "training_options": options, **schedules,
             "training_eval": {"games": args.eval_games, "best_mean": progress["best_eval"]}}
 
 
@@ -857,8 +876,7 @@ def export_last(args):
     network = atari_model.QNetwork(int(state["online"]["head.weight"].shape[0]) // outputs, **shape,
                                    screen=args.screen)
     network.load_state_dict(state["online"])
-    progress = state["progress"]
-    atari_model.save_model(network, run.last, model_card(args, progress, progress["hours"]))
+    atari_model.save_model(network, run.last, model_card(args, state["progress"]))
     return run.last
 
 
@@ -910,7 +928,7 @@ def evaluate(online, args, progress, run, stopwatch, device):
     progress["best_eval"] = max(mean, progress["best_eval"])  # before the card, which reports it
     print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
           f"(best so far {progress['best_eval']:.1f})", file=sys.stderr, flush=True)
-    card = dict(model_card(args, progress, hours), evaluation={"games": len(scores), "mean": round(mean, 1)})
+    card = dict(model_card(args, progress), evaluation={"games": len(scores), "mean": round(mean, 1)})
     # every evaluated network is kept, so that a longer evaluation can choose among them later
     os.makedirs(run.evaluated_dir, exist_ok=True)
     kept = run.evaluated(progress["step"])

@@ -250,12 +250,17 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     if card["trained_steps"] > stopped:
         assert card["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
         assert card["train_every_schedule"] == [[0, 16], [stopped, 8]]
+    else:  # the first start's network, evaluated in the refill, never learned with the new values
+        assert card["learning_rate_schedule"] == [[0, 1e-4]] and card["train_every_schedule"] == [[0, 16]]
+        assert card["training_options"]["learning_rate"] == 1e-4 and card["training_options"]["train_every"] == 16
     evaluated = sorted(os.listdir(out / "evaluated"))  # every evaluation's network is kept
     assert evaluated == ["step-000001600.json", "step-000001600.safetensors",
                          "step-000003200.json", "step-000003200.safetensors"]
     assert atari_model.read_card(str(out / "evaluated" / evaluated[1]))["evaluation"]["games"] == 1
-    best = out / "evaluated" / f"step-{card['trained_steps']:09d}.safetensors"  # the best is a copy of one
-    assert best.read_bytes() == model.read_bytes() and atari_model.read_card(str(best)) == card
+    copies = [name for name in evaluated[1::2] if (out / "evaluated" / name).read_bytes() == model.read_bytes()]
+    assert len(copies) == 1 and atari_model.read_card(str(out / "evaluated" / copies[0])) == card  # the best is one
+    for name in evaluated[1::2]:  # a card gives how far its network had learned, never past its evaluation
+        assert 0 < atari_model.read_card(str(out / "evaluated" / name))["trained_steps"] <= int(name[5:14])
     played = run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100)
     play_lines(played, 1)
 
@@ -301,33 +306,50 @@ def test_training_is_deterministic(run, tmp_path):
 
 
 def test_resume_refills_the_buffer_before_learning(run, tmp_path):
-    """--refill: a resumed run stores that many steps before its first update, and skips the
-    evaluations of the network it began with; it is refused without --resume or beyond the buffer."""
+    """--refill: a resumed run stores that many steps before its first update, evaluates the
+    network it began with once (its card: the training of that network, not the refill's), and
+    is refused without --resume or beyond the buffer."""
     out, tiny = tmp_path / "run", [str(v) for v in TINY]
     tiny[tiny.index("--eval-every") + 1] = "800"
-    tiny[tiny.index("--steps") + 1] = "1600"
+    tiny[tiny.index("--steps") + 1] = "1200"  # ends between evaluations: its last network not evaluated
     first = run("bot_6_train.py", "--out", out, *tiny)
     assert first.returncode == 0, first.stderr
     updates = torch.load(out / "checkpoint.pt", weights_only=True)["progress"]["updates"]
     shipped = (out / "SpaceInvaders-v0.safetensors").read_bytes()
     # a new --model-name keeps the first start's best apart from the resumed run's
     resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 1200,
-                  "--model-name", "later")
+                  "--model-name", "later", "--eval-every", 400)
     assert resumed.returncode == 0, resumed.stderr
     assert resumed.stdout.startswith(f"best model: {out / 'later.safetensors'}")
     assert (out / "SpaceInvaders-v0.safetensors").read_bytes() == shipped
-    assert atari_model.read_card(str(out / "later.safetensors"))["trained_steps"] == 3200
     rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
-    # learning goes on from the step that stores the 1200th transition, step 2800
-    assert [s for s in rows if s > 1600 and not rows[s]["loss"]] == [2000, 2400]
-    assert rows[1600]["loss"] and rows[2800]["loss"] and rows[3200]["loss"]
+    # learning goes on from the step that stores the 1200th transition, step 2400
+    assert [s for s in rows if s > 1200 and not rows[s]["loss"]] == [1600, 2000]
+    assert rows[1200]["loss"] and rows[2400]["loss"] and rows[3200]["loss"]
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["progress"]["updates"] > updates and state["progress"]["step"] == 3200
-    assert [int(r["step"]) for r in read_rows(out / "eval_log.csv")] == [800, 1600, 3200]  # not 2400
+    # the first start's last network once in the refill (at 1600, not again at 2000), then each learned one
+    assert [int(r["step"]) for r in read_rows(out / "eval_log.csv")] == [800, 1600, 2400, 2800, 3200]
+    for evaluated, trained in ((1600, 1200), (2400, 2400)):
+        card = atari_model.read_card(str(out / "evaluated" / f"step-{evaluated:09d}.safetensors"))
+        assert card["trained_steps"] == trained and card["trained_frames"] == int(rows[trained]["frames"])
+        assert abs(card["training_hours"] - float(rows[trained]["hours"])) < 0.002  # the row's hours: a moment later
+    assert atari_model.read_card(str(out / "later.safetensors"))["trained_steps"] in (1200, 2400, 2800, 3200)
     assert state["options"]["model_name"] == "later"
-    again = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--refill", 400)  # the name stays
+    # the name stays; --refill 400 is less than --learning-starts, so nothing is learned up to 3600
+    again = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--refill", 400,
+                "--learning-rate", 2e-5)
     assert again.returncode == 0, again.stderr
     assert again.stdout.startswith(f"best model: {out / 'later.safetensors'}")
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["progress"]["trained"]["step"] == 3200 and state["progress"]["step"] == 3600
+    assert state["progress"]["learning_rate_schedule"] == [[0, 1e-4], [3200, 2e-5]]
+    assert len(read_rows(out / "eval_log.csv")) == 5  # the 3200 network is not evaluated again at 3600
+    # the network never learned at the new rate, and its card says so
+    assert run("bot_6_train.py", "--out", out, "--export").returncode == 0
+    card = atari_model.read_card(str(out / "last.safetensors"))
+    assert card["trained_steps"] == 3200 and card["trained_frames"] == int(rows[3200]["frames"])
+    assert card["learning_rate_schedule"] == [[0, 1e-4]] and card["training_options"]["learning_rate"] == 1e-4
     for args, message in ((["--resume", "--refill", 4001, "--steps", 4000], "holds 4000 transitions"),
                           (["--refill", 10], "--refill is for --resume")):
         refused = run("bot_6_train.py", "--out", out, *args)
