@@ -750,14 +750,14 @@ def train(args):
     learner = Learner(games.n_actions, args, device)
     progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0, "best_eval": -1.0,
                 "evals": 0, "evaluated_updates": -1,  # learner.updates at the last evaluation
-                "trained": {"step": 0, "frames": 0, "hours": 0.0},  # the progress at the last update
                 **{key + "_schedule": [[0, getattr(args, key)]] for key in SCHEDULED_OPTIONS}}
     if state is not None:
-        progress.update(state["progress"], trained=trained_so_far(state["progress"]))
+        progress.update(state["progress"])
         learner.load_state_dict(state, progress["updates"])
         rng.bit_generator.state = state["rng_numpy"]
         random.setstate(state["rng_python"])
         torch.set_rng_state(state["rng_torch"])
+    progress["trained"] = trained_so_far(progress)  # the progress at the last update; a new run's: step 0
     schedule_options(progress, args)
     run.start_logs(progress["step"], {key: progress[key + "_schedule"] for key in SCHEDULED_OPTIONS})
     if progress["step"] >= args.steps:
