@@ -12,7 +12,8 @@ Everything that decides what the network sees lives here, so that `bot_6_dqn.py`
   stack is filled with copies of the first image;
 * the network maps that stack to quantiles of the return of each action: at N fixed
   fractions (`QNetwork`, QR-DQN) or at any fraction it is given (`ImplicitQuantileNetwork`,
-  IQN); Q(s, a) is the mean of the quantiles, and the agent acts by argmax of Q.
+  IQN); Q(s, a) is the mean of the quantiles, and the agent acts by argmax of Q. Its
+  convolutional torso is the Nature DQN's three layers or IMPALA's residual network (`TORSOS`).
 
 Weights are stored as safetensors, with the network's shape and the preprocessing in the
 file's metadata and in a small JSON file beside it. Nothing is ever unpickled.
@@ -105,7 +106,7 @@ class FrameStack:
 
 
 class QNetwork(nn.Module):
-    """The Nature DQN torso with a quantile head (QR-DQN): uint8 [B, 4, 84, 84] -> [B, A, N].
+    """A convolutional torso with a quantile head (QR-DQN): uint8 [B, 4, 84, 84] -> [B, A, N].
 
     For each action it predicts N quantiles of the return, at the fixed fractions
     tau_i = (2i + 1) / 2N; Q(s, a) is their mean. `screen` (a key of SCREENS) is what it is
@@ -114,13 +115,12 @@ class QNetwork(nn.Module):
 
     head_kind = "qr"
 
-    def __init__(self, n_actions, n_quantiles, screen="last"):
+    def __init__(self, n_actions, n_quantiles, screen="last", torso="nature"):
         super().__init__()
         self.n_actions, self.n_quantiles, self.screen = n_actions, int(n_quantiles), known_screen(screen)
-        self.torso = nn.Sequential(
-            *nature_convolutions(),
-            nn.Linear(CONV_FEATURES, HIDDEN), nn.ReLU(inplace=True),
-        )
+        self.torso_kind = torso
+        convolutions, features = torso_convolutions(torso)
+        self.torso = nn.Sequential(*convolutions, nn.Linear(features, HIDDEN), nn.ReLU(inplace=True))
         self.head = nn.Linear(HIDDEN, n_actions * self.n_quantiles)
         # channels_last runs the convolutions about twice as fast on CPUs
         self.to(memory_format=torch.channels_last)
@@ -139,14 +139,14 @@ class QNetwork(nn.Module):
 
     def config(self):
         """What rebuilds the network: build_network(config())."""
-        return {"n_actions": self.n_actions, "n_quantiles": self.n_quantiles}
+        return with_torso({"n_actions": self.n_actions, "n_quantiles": self.n_quantiles}, self.torso_kind)
 
 
 class ImplicitQuantileNetwork(nn.Module):
     """IQN (Dabney et al. 2018): the quantile of the return at any fraction tau in (0, 1).
 
-    Z_tau(s, a) = f(psi(s) * phi(tau))_a: psi(s) the Nature torso's convolutional features
-    (3136 of them), phi(tau) = ReLU(W cos(pi i tau) + b) for i = 0..63, the same width,
+    Z_tau(s, a) = f(psi(s) * phi(tau))_a: psi(s) the torso's convolutional features (3136 of
+    the Nature torso's), phi(tau) = ReLU(W cos(pi i tau) + b) for i = 0..63, the same width,
     multiplied into them feature by feature; then the 512-unit layer and one output per action.
     Training draws the fractions at random; acting takes Q(s, a) as the mean over
     `n_act_taus` evenly spaced fractions (the midpoint rule for the mean over tau ~ U(0, 1)).
@@ -154,13 +154,15 @@ class ImplicitQuantileNetwork(nn.Module):
 
     head_kind = "iqn"
 
-    def __init__(self, n_actions, embedding_dim=64, n_act_taus=32, screen="last"):
+    def __init__(self, n_actions, embedding_dim=64, n_act_taus=32, screen="last", torso="nature"):
         super().__init__()
         self.n_actions, self.screen = n_actions, known_screen(screen)
         self.embedding_dim, self.n_act_taus = int(embedding_dim), int(n_act_taus)
-        self.torso = nn.Sequential(*nature_convolutions())
-        self.tau_embedding = nn.Linear(self.embedding_dim, CONV_FEATURES)
-        self.hidden = nn.Linear(CONV_FEATURES, HIDDEN)
+        self.torso_kind = torso
+        convolutions, features = torso_convolutions(torso)
+        self.torso = nn.Sequential(*convolutions)
+        self.tau_embedding = nn.Linear(self.embedding_dim, features)
+        self.hidden = nn.Linear(features, HIDDEN)
         self.head = nn.Linear(HIDDEN, n_actions)
         self.register_buffer("frequencies", torch.arange(self.embedding_dim) * math.pi, persistent=False)
         self.to(memory_format=torch.channels_last)
@@ -171,8 +173,8 @@ class ImplicitQuantileNetwork(nn.Module):
 
     def forward(self, frames, taus):
         """The quantiles of each action's return at fractions taus [B, N], [B, A, N]."""
-        features = self.torso(as_input(frames))  # [B, 3136]
-        embedded = torch.relu(self.tau_embedding(torch.cos(taus[..., None] * self.frequencies)))  # [B, N, 3136]
+        features = self.torso(as_input(frames))  # [B, F], F = 3136 for the Nature torso
+        embedded = torch.relu(self.tau_embedding(torch.cos(taus[..., None] * self.frequencies)))  # [B, N, F]
         hidden = torch.relu(self.hidden(features[:, None, :] * embedded))  # [B, N, 512]
         return self.head(hidden).transpose(1, 2)  # [B, A, N]
 
@@ -182,12 +184,18 @@ class ImplicitQuantileNetwork(nn.Module):
         return self.forward(frames, taus).mean(dim=2)
 
     def config(self):
-        return {"n_actions": self.n_actions, "head": "iqn", "embedding_dim": self.embedding_dim,
-                "n_act_taus": self.n_act_taus}
+        return with_torso({"n_actions": self.n_actions, "head": "iqn", "embedding_dim": self.embedding_dim,
+                           "n_act_taus": self.n_act_taus}, self.torso_kind)
 
 
-CONV_FEATURES = 64 * 7 * 7  # the Nature torso's convolutional features of an 84x84 stack
-HIDDEN = 512  # units of its fully connected layer
+HIDDEN = 512  # units of the fully connected layer after the torso
+# the convolutional torsos a network can have; the first is the one of files that name none
+TORSOS = {
+    "nature": "the Nature DQN's three convolutions (3136 features)",
+    "impala": "IMPALA's residual network: three stacks of a convolution, a max pool and two residual "
+              "blocks, 16, 32 and 32 channels (3872 features)",
+}
+IMPALA_CHANNELS = (16, 32, 32)
 
 
 def known_screen(screen):
@@ -207,6 +215,45 @@ def nature_convolutions():
             nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(inplace=True),
             nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(inplace=True),
             nn.Flatten()]
+
+
+class ResidualBlock(nn.Module):
+    """x + conv(ReLU(conv(ReLU(x)))), two 3x3 convolutions that keep the size and the channels."""
+
+    def __init__(self, channels):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, kernel_size=3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, kernel_size=3, padding=1)
+
+    def forward(self, x):
+        return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
+
+
+def impala_convolutions():
+    """IMPALA's torso (Espeholt et al. 2018), as in Dopamine's IQN: per stack, a 3x3 convolution,
+    a 3x3 max pool of stride 2 (84 -> 42 -> 21 -> 11) and two residual blocks; [B, 4, 84, 84] ->
+    [B, 32 * 11 * 11]."""
+    layers, channels_in = [], STACK
+    for channels in IMPALA_CHANNELS:
+        layers += [nn.Conv2d(channels_in, channels, kernel_size=3, padding=1),
+                   nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
+                   ResidualBlock(channels), ResidualBlock(channels)]
+        channels_in = channels
+    return layers + [nn.ReLU(), nn.Flatten()]
+
+
+def torso_convolutions(torso):
+    """The layers of a torso named in TORSOS, and how many features they give an 84x84 stack."""
+    if torso == "nature":
+        return nature_convolutions(), 64 * 7 * 7
+    if torso == "impala":
+        return impala_convolutions(), IMPALA_CHANNELS[-1] * 11 * 11
+    raise ValueError(f"unknown torso {torso!r}")
+
+
+def with_torso(config, torso):
+    """A network's config, naming its torso unless it is the Nature one (older files name none)."""
+    return config if torso == "nature" else dict(config, torso=torso)
 
 
 def as_input(frames):

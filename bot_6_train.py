@@ -49,6 +49,7 @@ N_STEP = 3  # steps of real reward before bootstrapping from the target network
 TARGET_UPDATE = 1000  # gradient updates between copies of the online network into the target
 DOUBLE_Q = "off"  # "on": the online network picks the next action a*, the target network values it
 HEAD = "qr"  # "qr": N quantiles at fixed fractions (QR-DQN); "iqn": at sampled fractions (IQN)
+TORSO = "nature"  # the convolutions: "nature" (3 layers) or "impala" (15, residual; about 9x the cost)
 N_QUANTILES = 50  # qr: quantiles of the return per action
 N_TAUS, N_TARGET_TAUS = 8, 8  # iqn: fractions drawn per update for the online (N) and target (N') quantiles
 N_ACT_TAUS = 32  # iqn: evenly spaced fractions whose quantiles' mean is Q(s, a) when acting (K)
@@ -74,8 +75,9 @@ MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NA
 def build_network(args, n_actions):
     """QR-DQN's network (N quantiles at fixed fractions) or IQN's (quantiles at the fractions it is given)."""
     if args.head == "iqn":
-        return atari_model.ImplicitQuantileNetwork(n_actions, args.embedding_dim, args.n_act_taus, screen=args.screen)
-    return atari_model.QNetwork(n_actions, args.n_quantiles, screen=args.screen)
+        return atari_model.ImplicitQuantileNetwork(n_actions, args.embedding_dim, args.n_act_taus,
+                                                   screen=args.screen, torso=args.torso)
+    return atari_model.QNetwork(n_actions, args.n_quantiles, screen=args.screen, torso=args.torso)
 
 
 # --- 2. the games: where transitions come from ----------------------------------------------------

@@ -1,6 +1,7 @@
-"""What one gradient update and one acting pass cost, by head, with bot_6_train's own Learner.
+"""What one gradient update and one acting pass cost, by head and torso, with bot_6_train's own Learner.
 
-    python benchmarks/update_cost.py                  # QR-DQN and IQN with N = N' = 8, 16, 32, 64
+    python benchmarks/update_cost.py                  # QR-DQN and IQN with N = N' = 8, 16, 32, 64;
+                                                      # then both with IMPALA's torso (IQN: N = N' = 8)
     python benchmarks/update_cost.py --batch-size 64
 
 Random frames in a replay buffer of 16,000 transitions; each figure is the mean over --repeats
@@ -19,7 +20,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import bot_6_train  # noqa: E402
 from training import models  # noqa: E402
 
-HEADS = [[]] + [["--head", "iqn", "--n-taus", str(n), "--n-target-taus", str(n)] for n in (8, 16, 32, 64)]
+def iqn(n):
+    return ["--head", "iqn", "--n-taus", str(n), "--n-target-taus", str(n)]
+
+
+NETWORKS = [("qr, 50 quantiles", [])] + [(f"iqn, N = N' = {n}", iqn(n)) for n in (8, 16, 32, 64)] + [
+    ("qr, impala torso", ["--torso", "impala"]), ("iqn 8, impala torso", iqn(8) + ["--torso", "impala"])]
 
 
 def filled_replay(rng, n_envs=8, steps=2000):
@@ -49,13 +55,12 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     replay = filled_replay(rng)
     stacks = np.zeros((8, 4, 84, 84), np.uint8)
-    for head in HEADS:
-        options = bot_6_train.parse_args(["--batch-size", str(args.batch_size), *head])
+    for name, network in NETWORKS:
+        options = bot_6_train.parse_args(["--batch-size", str(args.batch_size), *network])
         options.bf16 = models.use_bf16(options.precision, torch.device("cpu"))
         learner = bot_6_train.Learner(6, options, torch.device("cpu"))
         update = timed(lambda: learner.learn(replay), args.repeats)
         act = timed(lambda: learner.act(stacks, 0.01, rng), args.repeats)
-        name = "qr, 50 quantiles" if not head else f"iqn, N = N' = {head[3]}"
         print(f"{name:20s} update (batch {args.batch_size}) {update:6.1f} ms   act (8 games) {act:5.2f} ms", flush=True)
 
 

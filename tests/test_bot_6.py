@@ -276,3 +276,30 @@ def test_implicit_quantile_network_saves_loads_and_plays(run, tmp_path):
     play_lines(run("bot_6_dqn.py", "--model", path, "--episodes", 1, "--max-steps", 50), 1)
     fixed = atari_model.QNetwork(6, 4)  # QR-DQN: its fractions are fixed, (2i + 1) / 2N
     assert torch.equal(fixed.fractions(2), torch.tensor([[0.125, 0.375, 0.625, 0.875]] * 2))
+
+
+@pytest.mark.parametrize("head", ["qr", "iqn"])
+def test_impala_torso_for_either_head(head, tmp_path):
+    """IMPALA's residual torso gives 32 x 11 x 11 features to either head; its file names it and loads back."""
+    torch.manual_seed(0)
+    config = {"n_actions": 6, "n_quantiles": 4} if head == "qr" else {"n_actions": 6, "head": "iqn", "embedding_dim": 16, "n_act_taus": 4}
+    network = atari_model.build_network(dict(config, torso="impala"), screen="average")
+    features = network.torso[:-2] if head == "qr" else network.torso  # the QR torso ends in its 512-unit layer
+    frames = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8)
+    assert features(atari_model.as_input(frames)).shape == (2, 3872)
+    convolutions = [m for m in network.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convolutions) == 15 and all(c.kernel_size == (3, 3) for c in convolutions)
+    block = next(m for m in network.modules() if isinstance(m, atari_model.ResidualBlock))
+    x = torch.randn(1, block.conv1.in_channels, 5, 5)
+    torch.nn.init.zeros_(block.conv2.weight), torch.nn.init.zeros_(block.conv2.bias)
+    assert torch.equal(block(x), x)  # the skip connection: a block whose last convolution is zero passes x on
+    assert network.config() == dict(config, torso="impala")
+    path = str(tmp_path / "impala.safetensors")
+    atari_model.save_model(network, path, {"env": "SpaceInvaders-v0"})
+    loaded = atari_model.load_model(path)
+    assert loaded.config() == dict(config, torso="impala")
+    assert torch.equal(loaded.q_values(frames), network.q_values(frames))
+    nature = atari_model.build_network(config)  # files that name no torso hold the Nature one
+    assert "torso" not in nature.config() and len([m for m in nature.modules() if isinstance(m, torch.nn.Conv2d)]) == 3
+    with pytest.raises(ValueError, match="unknown torso"):
+        atari_model.build_network(dict(config, torso="resnet50"))

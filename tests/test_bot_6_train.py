@@ -207,6 +207,28 @@ def test_resume_keeps_the_run_options():
     assert args.model_name == bot_6_train.MODEL_NAME
 
 
+def test_impala_torso_trains_resumes_and_plays(run, tmp_path):
+    """--torso impala: the run learns with IMPALA's convolutions, its checkpoint keeps the choice
+    (a resume that names none goes on with it) and bot_6 plays its model from the file alone."""
+    out = tmp_path / "run"
+    tiny = ["--threads", 1, "--steps", 800, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
+            "--eval-every", 800, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
+            "--epsilon-steps", 400, "--head", "iqn", "--torso", "impala"]
+    result = run("bot_6_train.py", "--out", out, *tiny)
+    assert result.returncode == 0, result.stderr
+    state = read_checkpoint(out)
+    assert state["options"]["torso"] == "impala" and state["progress"]["updates"] > 0
+    assert state["online"]["torso.0.weight"].shape == (16, 4, 3, 3)
+    assert state["online"]["tau_embedding.weight"].shape == (3872, 64)
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 1200, "--threads", 1)
+    assert resumed.returncode == 0, resumed.stderr
+    resumed_state = read_checkpoint(out)
+    assert resumed_state["progress"]["step"] == 1200 and resumed_state["options"]["torso"] == "impala"
+    model = out / "SpaceInvaders-v0.safetensors"
+    assert atari_model.read_card(str(model))["network"]["torso"] == "impala"
+    play_lines(run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 50), 1)
+
+
 def test_old_log_rows_get_the_scheduled_values(tmp_path):
     """A train_log.csv written before the scheduled options' columns gets them filled in from the schedules."""
     old_fields = [f for f in logs.TRAIN_FIELDS if f not in options.SCHEDULED]

@@ -23,7 +23,7 @@ from training import prioritized_replay
 # Options that fix the run: kept in the checkpoint, read back on --resume
 RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size", "replay", "priority_exponent",
                "importance_exponent", "train_every", "learning_starts", "learning_rate", "adam_eps", "gamma",
-               "n_step", "head", "n_quantiles", "n_taus", "n_target_taus", "n_act_taus", "embedding_dim",
+               "n_step", "head", "torso", "n_quantiles", "n_taus", "n_target_taus", "n_act_taus", "embedding_dim",
                "target_update", "double_q", "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm",
                "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "steps", "hours")
 # Options that only decide how long the run goes and what is logged, measured and written: a
@@ -39,7 +39,7 @@ SCHEDULED = {"learning_rate": ("learning rate", lambda value: f"lr {float(value)
              "replay": ("replay", lambda value: f"{value} replay"),
              "double_q": ("double Q", lambda value: f"double Q {value}")}
 # Run options newer than the first checkpoints, and the value those checkpoints ran with
-OLD_CHECKPOINT_OPTIONS = {"head": "qr", "screen": "last", "replay": "uniform", "double_q": "off"}
+OLD_CHECKPOINT_OPTIONS = {"head": "qr", "torso": "nature", "screen": "last", "replay": "uniform", "double_q": "off"}
 
 
 def build_parser(hp):
@@ -103,6 +103,8 @@ def add_learning_options(parser, hp):
     add("--n-step", type=pos, default=hp.N_STEP, help="steps of reward before bootstrapping")
     add("--head", choices=sorted(atari_model.HEADS), default=hp.HEAD,
         help="qr: N quantiles at fixed fractions (QR-DQN); iqn: quantiles at sampled fractions (IQN)")
+    add("--torso", choices=list(atari_model.TORSOS), default=hp.TORSO,
+        help="the convolutions: nature (the Nature DQN's 3) or impala (IMPALA's 15, residual)")
     add("--n-quantiles", type=pos, default=hp.N_QUANTILES, help="quantiles per action (qr)")
     add("--n-taus", type=pos, default=hp.N_TAUS, help="fractions drawn for the online network's quantiles (iqn: N)")
     add("--n-target-taus", type=pos, default=hp.N_TARGET_TAUS, help="fractions drawn for the target's (iqn: N')")
