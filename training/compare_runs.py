@@ -12,7 +12,6 @@ reached a point shows "-".
 import argparse
 import csv
 import os
-import sys
 
 import numpy as np
 
