@@ -391,8 +391,9 @@ def start(args, device):
     progress["starts"] += 1
     replay = make_replay(args, rng)
     games.start(args.seed + 1000 * (progress["starts"] - 1))
-    # learning waits for this many new transitions (--refill is None on a new run), never more than the buffer holds
-    fill = min(max(args.learning_starts, args.refill or 0), replay.capacity * args.num_envs)
+    # learning waits for this many new transitions (--refill: on a resume only), never more than the buffer holds
+    refill = args.refill if state is not None else None
+    fill = min(max(args.learning_starts, refill or 0), replay.capacity * args.num_envs)
     return learner, games, replay, progress, rng, fill
 
 

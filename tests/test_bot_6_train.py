@@ -368,7 +368,7 @@ def test_recipe_fixes_a_whole_run_and_its_schedules(run, tmp_path):
     schedules = {"learning_rate": [[0, 1e-4], [800, 5e-5]], "train_every": [[0, 16], [1200, 8]],
                  "replay": [[0, "uniform"], [1200, "prioritized"]], "screen": [[0, "last"], [1600, "average"]],
                  "double_q": [[0, "off"], [1600, "on"]]}
-    recipe.write_text(json.dumps({"about": "a test", "options": {**RECIPE_TINY, **schedules}}))
+    recipe.write_text(json.dumps({"about": "a test", "options": {**RECIPE_TINY, **schedules, "refill": 1200}}))
     out = tmp_path / "run"
     result = run("bot_6_train.py", "--recipe", recipe, "--out", out, "--threads", 1)
     assert result.returncode == 0, result.stderr
@@ -395,6 +395,11 @@ def test_recipe_fixes_a_whole_run_and_its_schedules(run, tmp_path):
     # the command line wins over the recipe; a resumed run keeps its recipe, and refuses another
     again = run("bot_6_train.py", "--out", out, "--resume", "--recipe", recipe)
     assert again.returncode == 1 and "--recipe starts a new run" in again.stderr.strip().splitlines()[-1]
+    # the recipe's refill: not for the new run (it learned from step 400 on), for each resume
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--threads", 1)
+    assert resumed.returncode == 0, resumed.stderr
+    rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
+    assert [s for s in rows if s > 2400 and not rows[s]["loss"]] == [2800, 3200] and rows[3600]["loss"]
 
 
 @pytest.mark.parametrize("content,message", [

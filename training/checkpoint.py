@@ -128,16 +128,16 @@ def restore_learner(learner, state):
 def begin(args):
     """On --resume, the checkpoint's state, its options restored into args; None for a new run.
     Refuses --refill without --resume or beyond the buffer, and a new run where a checkpoint is."""
-    if args.refill is not None and not args.resume:
+    if "refill" in args.explicit and not args.resume:  # a recipe's refill is for the run's resumes
         raise bot_common.UserError("--refill is for --resume: a new run stores --learning-starts steps "
                                    "before learning")
-    if not args.resume:
-        if exists(args.out):
-            raise bot_common.UserError(f"{path_in(args.out)} exists: continue that run with --resume, "
-                                       "or pick another --out")
-        return None
-    state = load(args.out)
-    options.restore(args, state)
+    state = None
+    if args.resume:
+        state = load(args.out)
+        options.restore(args, state)
+    elif exists(args.out):
+        raise bot_common.UserError(f"{path_in(args.out)} exists: continue that run with --resume, "
+                                   "or pick another --out")
     if (args.refill or 0) > args.buffer_size:
         raise bot_common.UserError(f"--refill {args.refill}: the run's replay buffer holds {args.buffer_size} "
                                    "transitions; ask for that many or fewer")

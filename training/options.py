@@ -25,11 +25,12 @@ RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size",
                "importance_exponent", "train_every", "learning_starts", "learning_rate", "adam_eps", "gamma",
                "n_step", "head", "torso", "n_quantiles", "n_taus", "n_target_taus", "n_act_taus", "embedding_dim",
                "target_update", "double_q", "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm",
-               "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "steps", "hours")
+               "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "steps", "hours",
+               "refill")
 # Options that only decide how long the run goes and what is logged, measured and written: a
 # value given on the command line with --resume replaces the checkpoint's. A new --model-name
 # keeps a shipped model apart from the run's later best networks.
-ADJUSTABLE = ("steps", "hours", "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name")
+ADJUSTABLE = ("steps", "hours", "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "refill")
 # Options that steer learning and follow a schedule; given on the command line with --resume, a
 # value becomes a new point [step, value] of its schedule from the checkpoint's step on (the
 # schedule's later points are dropped). Each key: its name in messages, and how the curve labels it.
@@ -96,7 +97,8 @@ def add_learning_options(parser, hp):
     add("--learning-starts", type=nonneg, default=hp.LEARNING_STARTS, help="steps stored before learning")
     add("--refill", type=nonneg, default=hp.REFILL,
         help="on --resume: steps stored in the emptied replay buffer before learning goes on, from the "
-             "run's --learning-starts (none given) up to --buffer-size")
+             "run's --learning-starts (none given) up to --buffer-size; kept for later resumes, so a "
+             "recipe's value serves every resume of its run")
     add("--learning-rate", type=posf, default=hp.LEARNING_RATE, help="Adam's learning rate (scheduled)")
     add("--adam-eps", type=posf, default=hp.ADAM_EPS, help="Adam's epsilon")
     add("--gamma", type=prob, default=hp.GAMMA, help="discount factor")
