@@ -19,7 +19,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import atari_model  # noqa: E402
 import bot_common  # noqa: E402
-from training import checkpoint  # noqa: E402
+import bot_6_train  # noqa: E402
+from training import checkpoint, models, options  # noqa: E402
 
 
 def played_states(network, steps=300, games=8, seed=0):
@@ -53,14 +54,14 @@ def main(argv=None):
 
     try:
         state = checkpoint.read(args.checkpoint)
-        options = state["options"]
-        if options.get("head") != "iqn":
+        if state["options"].get("head") != "iqn":
             raise ValueError("not the checkpoint of an IQN run")
     except (OSError, ValueError, KeyError, SafetensorError) as error:
         bot_common.fail(f"{args.checkpoint}: not a readable IQN checkpoint ({str(error)[:80]})")
     torch.manual_seed(0)
-    network = atari_model.ImplicitQuantileNetwork(len(state["online"]["head.bias"]), options["embedding_dim"], options["n_act_taus"],
-                                                  screen=options["screen"], torso=options.get("torso", "nature"))
+    run = bot_6_train.parse_args([])  # the run's options, as --export restores them
+    options.restore(run, state, renew=False)
+    network = bot_6_train.build_network(run, state["online"]["head.bias"].numel() // models.outputs_per_action(run))
     network.load_state_dict(state["online"])
     network.eval()
     states = played_states(network)
@@ -71,7 +72,7 @@ def main(argv=None):
     top2 = q_acting.topk(2, dim=1).values
     same = (sampled.argmax(2) == q_acting.argmax(1)).float().mean().item()
     print(f"{len(states)} states from step {state['progress']['step']:,}: a* from {args.n_target_taus} random "
-          f"fractions is the acting choice ({options['n_act_taus']} fractions) in {same:.1%} of 20 draws")
+          f"fractions is the acting choice ({run.n_act_taus} fractions) in {same:.1%} of 20 draws")
     print(f"median gap between the best and second Q: {top2[:, 0].sub(top2[:, 1]).median():.4f}; "
           f"mean |Q|: {q_acting.abs().mean():.3f}")
     print(f"max_a over random fractions minus max_a over the acting ones, mean: "
