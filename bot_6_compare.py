@@ -2,7 +2,8 @@
 
 The evaluations during training are short (16 games, a standard error near 60), so the network
 they call best is an optimistic pick. This plays every candidate on the same seeded games, more
-of them and on seeds the run's evaluations never use (they use 10,000 and up), and ranks them:
+of them and on seeds the run's evaluations never use (they use 10,000 and up), ranks them, and
+says by how many standard errors of the difference the first leads each of the others:
 
     python bot_6_compare.py models/evaluated/step-*.safetensors models/last.safetensors --episodes 32
 """
@@ -22,6 +23,17 @@ def summarize(path, scores):
     summary = bot_6_dqn.score_summary(scores)
     # np.std divides by n: over n - 1 it gives the standard error of the mean
     return {"model": path, "games": len(scores), **summary, "se": summary["std"] / max(len(scores) - 1, 1) ** 0.5}
+
+
+def lead(first, other):
+    """How far `first` leads `other`: the difference of their means, its standard error and the
+    ratio of the two. Two networks' games part ways within a few steps even on the same seeds, so
+    the two means count as independent: their standard errors add in quadrature."""
+    difference = first["mean"] - other["mean"]
+    se = (first["se"] ** 2 + other["se"] ** 2) ** 0.5
+    if se == 0:  # every game of both scored the same (a game or two each, or a cap on steps)
+        return difference, se, 0.0 if difference == 0 else float("inf")
+    return difference, se, difference / se
 
 
 def result_line(result):
@@ -64,6 +76,9 @@ def main(argv=None):
           f"{time.perf_counter() - start:.0f} s:")
     for place, result in enumerate(ranking, 1):
         print(f"{place:3d}. {result_line(result)}")
+    for place, result in enumerate(ranking[1:], 2):
+        difference, se, ratio = lead(ranking[0], result)
+        print(f"  1. leads {place}. by {difference:.1f} ± {se:.1f}: {ratio:.1f} standard errors of the difference")
     return ranking
 
 

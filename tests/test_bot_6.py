@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import save_file
 
 import atari_model
+import bot_6_compare
 from conftest import ROOT
 
 SHIPPED = os.path.join(ROOT, "models", "SpaceInvaders-v0.safetensors")
@@ -212,6 +213,7 @@ def test_cuda_without_gpu(run):
             "error: --device cuda was asked for, but torch sees no CUDA GPU"
 
 
+LEADS = re.compile(r"^  1\. leads (\d+)\. by (-?\d+\.\d) ± (\d+\.\d): -?(?:\d+\.\d|inf) standard errors of the difference$")
 RANKED = re.compile(r"^ *(\d+)\. +(\d+\.\d) ± +\d+\.\d  \(std \d+\.\d, min \d+, max \d+\)  (\S+)$")
 
 
@@ -225,14 +227,27 @@ def test_compare_ranks_the_candidates(run, tmp_path):
                  "--epsilon", 0, "--threads", 1)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
-    assert len(lines) == 7 and lines[3].startswith("Ranking, 2 games each on seed 1000")
-    ranking = [RANKED.match(line).groups() for line in lines[4:]]
+    assert len(lines) == 9 and lines[3].startswith("Ranking, 2 games each on seed 1000")
+    ranking = [RANKED.match(line).groups() for line in lines[4:7]]
     assert [int(place) for place, _, _ in ranking] == [1, 2, 3]
     means = {model: float(mean) for _, mean, model in ranking}
     assert list(means.values()) == sorted(means.values(), reverse=True)
     assert means[SHIPPED] == means[str(copy)]  # the same network on the same seeds: the same games
     assert means[SHIPPED] > means[str(untrained)]  # a trained network beats an untrained one
     assert [line.split()[-1] for line in lines[:3]] == [str(untrained), SHIPPED, str(copy)]  # in the order given
+    leads = [LEADS.match(line).groups() for line in lines[7:]]
+    assert [place for place, _, _ in leads] == ["2", "3"]
+    first, last = float(ranking[0][1]), float(ranking[2][1])
+    assert abs(float(leads[1][1]) - (first - last)) < 0.11 and float(leads[1][2]) >= 0
+    assert float(leads[0][1]) == 0.0  # the shipped network and its copy tie
+
+
+def test_lead_over_another_network_in_standard_errors():
+    """The gap between two means and its standard error, as the shipped network's choice used them."""
+    difference, se, ratio = bot_6_compare.lead({"mean": 1545.3, "se": 61.9}, {"mean": 1489.5, "se": 52.0})
+    assert round(difference, 1) == 55.8 and round(se, 1) == 80.8 and round(ratio, 2) == 0.69
+    assert bot_6_compare.lead({"mean": 5.0, "se": 0.0}, {"mean": 5.0, "se": 0.0})[2] == 0.0
+    assert bot_6_compare.lead({"mean": 9.0, "se": 0.0}, {"mean": 5.0, "se": 0.0})[2] == float("inf")
 
 
 def test_compare_checks_every_file_first(run, tmp_path):
