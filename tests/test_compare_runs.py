@@ -36,6 +36,15 @@ def test_scores_at_equal_frames_and_hours(tmp_path, capsys):
     assert (tmp_path / "runs.png").stat().st_size > 0
 
 
+def test_runs_too_short_for_a_point_say_so(tmp_path, capsys):
+    write_log(tmp_path / "long", [(1_000_000, 0.2, 3, 100), (2_000_000, 0.4, 6, 200)])
+    write_log(tmp_path / "short", [(600_000, 0.3, 2, 50)])
+    compare_runs.main([str(tmp_path / "long"), str(tmp_path / "short")])
+    out = capsys.readouterr().out
+    assert out.count("(no point yet: the second-longest run has not reached the first)") == 2
+    assert "| run |  |" not in out
+
+
 def test_a_folder_without_a_log_is_a_one_line_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
         compare_runs.main([str(tmp_path)])

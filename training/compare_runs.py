@@ -48,6 +48,8 @@ def window_mean(run, column, end, width):
 
 def table(runs, column, points, width, labels):
     """Markdown: one row per run, one column per point."""
+    if not len(points):
+        return "(no point yet: the second-longest run has not reached the first)"
     lines = ["| run | " + " | ".join(labels) + " |",
              "|---|" + "---|" * len(points)]
     for name, run in runs.items():
