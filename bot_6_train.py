@@ -30,7 +30,7 @@ import torch
 
 import atari_model
 import bot_common
-from training import checkpoint, models, options, prioritized_replay
+from training import checkpoint, models, options, prioritized_replay, replay_file
 from training.records import Records, crossed
 
 # --- hyperparameters (each is also an option: --learning-rate, --n-step, ...) ---------------------
@@ -61,6 +61,7 @@ REPLAY = "uniform"  # "uniform", or "prioritized" by each transition's last loss
 PRIORITY_EXPONENT = 0.5  # prioritized: P(i) in proportion to loss_i^alpha (0: uniform) ...
 IMPORTANCE_EXPONENT = 0.5  # ... and each loss weighed by P(i)^-beta (1: unbiased), as in Dopamine's Rainbow
 REFILL = None  # on --resume: steps stored in the emptied replay buffer before learning (None: LEARNING_STARTS)
+KEEP_REPLAY = "off"  # "on": a stop writes the replay buffer to OUT/replay/ (7 GB when full), --resume reads it back
 EVAL_EVERY = 250_000  # environment steps between evaluations on the play environment
 EVAL_GAMES = 16  # full games per evaluation: scores vary by hundreds from game to game, so fewer is noise
 EVAL_MAX_STEPS = None  # agent steps after which an evaluation game is cut short (None: play it out)
@@ -228,10 +229,13 @@ class ReplayBuffer:
 Batch = collections.namedtuple("Batch", "states actions returns discounts next_states weights where")
 
 
-def make_replay(args, rng):
-    """The buffer, drawing uniformly or (--replay prioritized) by priority: training/prioritized_replay.py."""
-    return prioritized_replay.drawing(ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng),
-                                      args)
+def make_replay(args, rng, kept_for=None):
+    """The buffer, drawing uniformly or (--replay prioritized) by priority: training/prioritized_replay.py.
+    kept_for: the progress of a resume with --keep-replay on, to read back the buffer its last stop
+    wrote (training/replay_file.py). Returns the buffer and how many transitions it holds."""
+    storage = ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
+    kept = replay_file.load(args.out, storage, kept_for) if kept_for is not None else 0
+    return prioritized_replay.drawing(storage, args), kept
 
 
 # --- 4. the target and the loss -------------------------------------------------------------------
@@ -341,7 +345,8 @@ def train(args):
     transitions; once the buffer holds LEARNING_STARTS new transitions (--refill on a resume),
     one gradient update every TRAIN_EVERY steps (the target network copied every TARGET_UPDATE
     updates); (3) logs every LOG_EVERY steps, an evaluation every EVAL_EVERY, a checkpoint every
-    CHECKPOINT_MINUTES; (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint.
+    CHECKPOINT_MINUTES; (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint (and with
+    --keep-replay on, the replay buffer beside it).
     """
     device = atari_model.pick_device(args.device)
     args.bf16 = models.use_bf16(args.precision, device)
@@ -368,7 +373,9 @@ def train(args):
             records.step(epsilon, ended_scores, losses)  # (3)
     finally:
         games.close()
-        records.close()  # (4)
+        if records.close() and args.keep_replay == "on":  # (4): a last checkpoint was written
+            print(f"replay buffer: {replay_file.save(args.out, replay, progress)} transitions written to "
+                  f"{replay_file.folder_in(args.out)}", file=sys.stderr, flush=True)
         for s, h in handlers.items():
             signal.signal(s, h)
     if stopping:
@@ -382,19 +389,20 @@ def train(args):
 def start(args, device):
     """Build the learner, the games and the replay buffer, or on --resume restore them from the
     checkpoint (options, networks, optimizer, counters, random generators). Each start plays fresh
-    games into an empty buffer (the 7 GB buffer is not saved): learning waits until it holds `fill`."""
+    games; the buffer (7 GB when full) starts empty, and learning waits until it holds `fill`
+    transitions, unless --keep-replay on read back the buffer the run's last stop wrote."""
     state = checkpoint.begin(args)  # None for a new run
     rng = bot_common.seed_everything(args.seed)
     games = TrainingGames(args.env, args.num_envs, args.screen)
     learner = Learner(games.n_actions, args, device)
     progress = checkpoint.restore(state, learner, rng, args)
     progress["starts"] += 1
-    replay = make_replay(args, rng)
+    replay, kept = make_replay(args, rng, progress if state is not None and args.keep_replay == "on" else None)
     games.start(args.seed + 1000 * (progress["starts"] - 1))
     # learning waits for this many new transitions (--refill: on a resume only), never more than the buffer holds
     refill = args.refill if state is not None else None
     fill = min(max(args.learning_starts, refill or 0), replay.capacity * args.num_envs)
-    return learner, games, replay, progress, rng, fill
+    return learner, games, replay, progress, rng, 0 if kept else fill
 
 
 def parse_args(argv=None):

@@ -187,6 +187,35 @@ def test_resume_refills_the_buffer_before_learning(run, tmp_path):
         assert message in refused.stderr.strip().splitlines()[-1]
 
 
+def test_a_kept_replay_buffer_lets_a_resume_learn_at_once(run, tmp_path):
+    """--keep-replay on: a stop writes the buffer beside the checkpoint; a resume reads it back
+    and learns from its first step; a buffer older than the checkpoint is not used."""
+    out, tiny = tmp_path / "run", [str(v) for v in TINY]
+    tiny[tiny.index("--steps") + 1] = "1200"
+    first = run("bot_6_train.py", "--out", out, *tiny, "--keep-replay", "on")
+    assert first.returncode == 0, first.stderr
+    assert f"replay buffer: 1200 transitions written to {out / 'replay'}" in first.stderr
+    manifest = json.loads((out / "replay" / "manifest.json").read_text())
+    assert manifest["step"] == 1200 and manifest["size"] == 300 and manifest["pos"] == 300
+    assert np.load(out / "replay" / "frames.npy", mmap_mode="r").shape == (4, 300, 84, 84)
+    # the option is kept: this resume reads the buffer back and learns at once, though it asks for a refill
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--refill", 1200)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "1200 transitions read back" in resumed.stderr and "refilling" not in resumed.stderr
+    rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
+    assert all(rows[s]["loss"] for s in (1600, 2000, 2400))
+    assert json.loads((out / "replay" / "manifest.json").read_text())["step"] == 2400
+    assert read_checkpoint(out)["options"]["keep_replay"] == "on"
+    # as if killed after a later checkpoint: the kept buffer is of an older step, so the run refills
+    manifest = json.loads((out / "replay" / "manifest.json").read_text())
+    (out / "replay" / "manifest.json").write_text(json.dumps(dict(manifest, step=2000)))
+    again = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 800)
+    assert again.returncode == 0, again.stderr
+    assert "is of step 2000, the checkpoint of step 2400" in again.stderr
+    rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
+    assert not rows[2800]["loss"] and rows[3200]["loss"]  # from the step that stores the 800th transition
+
+
 def test_resume_keeps_the_run_options():
     """On --resume the checkpoint's options win, except the adjustable and scheduled ones given anew."""
     saved = bot_6_train.parse_args(["--eval-games", "8", "--learning-rate", "0.001", "--gamma", "0.9"])

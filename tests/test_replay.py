@@ -154,3 +154,48 @@ def test_prioritized_replay_can_wrap_a_filled_buffer():
     items = np.arange(2 * uniform.capacity)
     np.testing.assert_array_equal(wrapped.priorities.get(items), from_start.priorities.get(items))
     assert wrapped.storage is uniform and wrapped.size == uniform.size
+
+
+@pytest.mark.parametrize("steps", [50, 130])  # a buffer not yet full, and one that has wrapped around
+def test_a_kept_buffer_reads_back_as_it_was(tmp_path, steps):
+    """training/replay_file: what a stop writes, a resume reads back: the same slots and the same
+    draws; a buffer of another checkpoint or shape, or a damaged one, is refused (refill)."""
+    from training import replay_file
+
+    replay, _ = collect(capacity=100, steps=steps, kind="prioritized")
+    progress = {"step": 1234, "updates": 56}
+    assert replay_file.save(str(tmp_path), replay, progress) == 2 * min(steps, 100)
+    storage = replay.storage
+    fresh = lambda capacity=100: ReplayBuffer(2, capacity * 2, 3, 0.9, np.random.default_rng(9))
+    again = fresh()
+    assert replay_file.load(str(tmp_path), again, progress) == 2 * min(steps, 100)
+    for field in replay_file.FIELDS:
+        assert np.array_equal(getattr(again, field), getattr(storage, field))
+    assert (again.pos, again.size) == (storage.pos, storage.size)
+    storage.rng = np.random.default_rng(9)
+    drawn, redrawn = storage.sample(16), again.sample(16)
+    assert np.array_equal(drawn.states, redrawn.states) and np.array_equal(drawn.returns, redrawn.returns)
+
+    for other, message in ((dict(progress, step=1300), "is of step 1234, the checkpoint of step 1300"),
+                           (dict(progress, updates=57), "is of step 1234")):
+        buffer = fresh()
+        assert replay_file.load(str(tmp_path), buffer, other) == 0 and buffer.size == 0
+    assert replay_file.load(str(tmp_path), fresh(capacity=50), progress) == 0
+    frames = tmp_path / replay_file.FOLDER / "frames.npy"
+    frames.write_bytes(frames.read_bytes()[:1000])  # cut short
+    buffer = fresh()
+    assert replay_file.load(str(tmp_path), buffer, progress) == 0 and buffer.size == 0 and not buffer.frames.any()
+    (tmp_path / replay_file.FOLDER / "manifest.json").unlink()
+    assert replay_file.load(str(tmp_path), fresh(), progress) == 0
+
+
+def test_kept_buffer_messages(tmp_path, capsys):
+    from training import replay_file
+
+    replay, _ = collect(capacity=20, steps=30)
+    replay_file.save(str(tmp_path), replay, {"step": 10, "updates": 1})
+    replay_file.load(str(tmp_path), ReplayBuffer(2, 40, 3, 0.9, np.random.default_rng(0)), {"step": 20, "updates": 2})
+    err = capsys.readouterr().err
+    assert "is of step 10, the checkpoint of step 20 (the run was not stopped cleanly after it): refilling" in err
+    replay_file.load(str(tmp_path), ReplayBuffer(2, 40, 3, 0.9, np.random.default_rng(0)), {"step": 10, "updates": 1})
+    assert "40 transitions read back" in capsys.readouterr().err

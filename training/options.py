@@ -26,11 +26,12 @@ RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size",
                "n_step", "head", "torso", "n_quantiles", "n_taus", "n_target_taus", "n_act_taus", "embedding_dim",
                "target_update", "double_q", "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm",
                "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "steps", "hours",
-               "refill")
+               "refill", "keep_replay")
 # Options that only decide how long the run goes and what is logged, measured and written: a
 # value given on the command line with --resume replaces the checkpoint's. A new --model-name
 # keeps a shipped model apart from the run's later best networks.
-ADJUSTABLE = ("steps", "hours", "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "refill")
+ADJUSTABLE = ("steps", "hours", "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "refill",
+              "keep_replay")
 # Options that steer learning and follow a schedule; given on the command line with --resume, a
 # value becomes a new point [step, value] of its schedule from the checkpoint's step on (the
 # schedule's later points are dropped). Each key: its name in messages, and how the curve labels it.
@@ -99,6 +100,9 @@ def add_learning_options(parser, hp):
         help="on --resume: steps stored in the emptied replay buffer before learning goes on, from the "
              "run's --learning-starts (none given) up to --buffer-size; kept for later resumes, so a "
              "recipe's value serves every resume of its run")
+    add("--keep-replay", choices=["off", "on"], default=hp.KEEP_REPLAY,
+        help="on: each stop writes the replay buffer to OUT/replay/ (about 7 GB when full: the disk's, not "
+             "git's), and --resume reads it back instead of refilling; kept for later resumes")
     add("--learning-rate", type=posf, default=hp.LEARNING_RATE, help="Adam's learning rate (scheduled)")
     add("--adam-eps", type=posf, default=hp.ADAM_EPS, help="Adam's epsilon")
     add("--gamma", type=prob, default=hp.GAMMA, help="discount factor")

@@ -56,10 +56,14 @@ class Records:
         self.last_checkpoint = self.stopwatch.hours()
 
     def close(self):
+        """The bar closed; a last checkpoint and the curve, if the run went on since it started.
+        Returns whether it wrote them."""
         self.bar.close()
         if self.progress["step"] > self.start_step:
             self.checkpoint()
             models.plot(self.args)
+            return True
+        return False
 
     def best_model(self):
         model = models.best_model(self.args.out, self.args.model_name)

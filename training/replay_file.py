@@ -1,0 +1,118 @@
+"""Keeping the replay buffer across a stop (--keep-replay on): written beside the checkpoint when
+a run stops, read back by --resume in place of a refill.
+
+A resume that refills starts learning from a buffer of its newest 20,000 transitions, replaying
+each of them dozens of times; the QR-DQN run of models/TRAINING.md lost ground for about 500,000
+steps after each such start. A kept buffer lets learning go on where it stopped. A full one is
+about 7 GB (one 84x84 frame and a few bytes per transition), so it is meant for the machine's
+own disk, not for git: OUT/replay/ holds one .npy file per field of bot_6_train.ReplayBuffer,
+numbers only (read with allow_pickle=False), and manifest.json, written last, which says which
+checkpoint the buffer belongs to. A run killed before a stop leaves a buffer older than its
+newest checkpoint; a resume then finds their steps differ and refills as usual.
+"""
+
+import json
+import os
+import sys
+
+import numpy as np
+
+import bot_common
+
+FOLDER = "replay"
+FORMAT = "bot_6_train-replay-v1"
+FIELDS = ("frames", "actions", "rewards", "terminal", "first")  # the arrays of ReplayBuffer, [games, slots, ...]
+
+
+def folder_in(out):
+    return os.path.join(out, FOLDER)
+
+
+def manifest_path(out):
+    return os.path.join(folder_in(out), "manifest.json")
+
+
+def save(out, replay, progress):
+    """Write the stored transitions of `replay` (or of the buffer it draws from) to OUT/replay/,
+    tied to the checkpoint of progress["step"]. The old manifest goes first, so that a stop
+    half-way through leaves no buffer that looks whole."""
+    storage = getattr(replay, "storage", replay)  # prioritized replay keeps its transitions in a ReplayBuffer
+    folder = folder_in(out)
+    os.makedirs(folder, exist_ok=True)
+    if os.path.exists(manifest_path(out)):
+        os.remove(manifest_path(out))
+    for field in FIELDS:
+        path = os.path.join(folder, field + ".npy")
+        if os.path.exists(path):  # the frames file is GB: never two of it on the disk at once
+            os.remove(path)
+        array = getattr(storage, field)[:, :storage.size]  # a buffer not yet full fills its slots from 0
+        bot_common.atomic_write(path, lambda tmp, array=array: write_array(tmp, array))
+    manifest = {"format": FORMAT, "step": progress["step"], "updates": progress["updates"],
+                "games": storage.n_envs, "capacity": storage.capacity, "pos": storage.pos, "size": storage.size}
+    bot_common.atomic_write(manifest_path(out), lambda tmp: write_json(tmp, manifest))
+    return storage.size * storage.n_envs
+
+
+def write_array(tmp, array):
+    with open(tmp, "wb") as f:  # np.save would add ".npy" to the temporary file's name
+        np.save(f, array)
+
+
+def write_json(tmp, value):
+    with open(tmp, "w") as f:
+        json.dump(value, f)
+
+
+def load(out, replay, progress):
+    """Fill `replay` (an empty ReplayBuffer) with the buffer kept in OUT/replay/ if it belongs to
+    the checkpoint of progress["step"]; return how many transitions it read (0: none fits, refill)."""
+    try:
+        with open(manifest_path(out)) as f:
+            manifest = json.load(f)
+    except FileNotFoundError:
+        say(f"no replay buffer kept in {folder_in(out)}: refilling")
+        return 0
+    except (OSError, ValueError) as error:
+        say(f"{manifest_path(out)} cannot be read ({error!s:.60}): refilling")
+        return 0
+    why = mismatch(manifest, replay, progress)
+    if why:
+        say(f"the replay buffer kept in {folder_in(out)} {why}: refilling")
+        return 0
+    size = manifest["size"]
+    try:
+        arrays = {field: np.load(os.path.join(folder_in(out), field + ".npy"), mmap_mode="r", allow_pickle=False)
+                  for field in FIELDS}
+        for field, array in arrays.items():
+            target = getattr(replay, field)
+            if array.shape != (replay.n_envs, size) + target.shape[2:] or array.dtype != target.dtype:
+                raise ValueError(f"{field}.npy holds {array.dtype} {array.shape}")
+        for field, array in arrays.items():
+            getattr(replay, field)[:, :size] = array  # read through the map, a part at a time
+    except (OSError, ValueError) as error:
+        for field in FIELDS:
+            getattr(replay, field)[:] = 0
+        say(f"the replay buffer kept in {folder_in(out)} is damaged ({error!s:.60}): refilling")
+        return 0
+    replay.pos, replay.size = manifest["pos"], size
+    say(f"replay buffer: {size * replay.n_envs} transitions read back from {folder_in(out)}, no refill")
+    return size * replay.n_envs
+
+
+def mismatch(manifest, replay, progress):
+    """Why a kept buffer cannot serve this resume, or None."""
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        return "is not one of bot_6_train.py"
+    if (manifest.get("step"), manifest.get("updates")) != (progress["step"], progress["updates"]):
+        return (f"is of step {manifest.get('step')}, the checkpoint of step {progress['step']} "
+                "(the run was not stopped cleanly after it)")
+    if (manifest.get("games"), manifest.get("capacity")) != (replay.n_envs, replay.capacity):
+        return (f"holds {manifest.get('games')} games of {manifest.get('capacity')} slots, this run's buffer "
+                f"{replay.n_envs} of {replay.capacity}")
+    if not 0 <= manifest.get("pos", -1) < replay.capacity or not 0 < manifest.get("size", 0) <= replay.capacity:
+        return "has a damaged manifest"
+    return None
+
+
+def say(message):
+    print(message, file=sys.stderr, flush=True)
