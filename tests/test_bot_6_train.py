@@ -1,6 +1,7 @@
 """bot_6_train: interrupt and resume, determinism, refills, options, recipes and schedules, checkpoints, heads."""
 
 import csv
+import glob
 import json
 import os
 import signal
@@ -429,6 +430,21 @@ def test_recipe_fixes_a_whole_run_and_its_schedules(run, tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
     assert [s for s in rows if s > 2400 and not rows[s]["loss"]] == [2800, 3200] and rows[3600]["loss"]
+
+
+@pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(ROOT, "recipes", "*.json"))),
+                         ids=os.path.basename)
+def test_every_committed_recipe_reads(path):
+    """Each recipe in recipes/ is one that the trainer takes as it is, and says what it is for."""
+    with open(path) as f:
+        recipe = json.load(f)
+    assert len(recipe["about"]) > 100
+    args = bot_6_train.parse_args(["--recipe", path])
+    for key, value in recipe["options"].items():
+        if key in options.SCHEDULED and isinstance(value, list):
+            assert args.schedules[key] == value and getattr(args, key) == value[0][1]
+        else:
+            assert getattr(args, key) == value
 
 
 @pytest.mark.parametrize("content,message", [
