@@ -374,8 +374,7 @@ def train(args):
     finally:
         games.close()
         if records.close() and args.keep_replay == "on":  # (4): a last checkpoint was written
-            print(f"replay buffer: {replay_file.save(args.out, replay, progress)} transitions written to "
-                  f"{replay_file.folder_in(args.out)}", file=sys.stderr, flush=True)
+            replay_file.save(args.out, replay, progress)
         for s, h in handlers.items():
             signal.signal(s, h)
     if stopping:

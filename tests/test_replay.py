@@ -199,3 +199,6 @@ def test_kept_buffer_messages(tmp_path, capsys):
     assert "is of step 10, the checkpoint of step 20 (the run was not stopped cleanly after it): refilling" in err
     replay_file.load(str(tmp_path), ReplayBuffer(2, 40, 3, 0.9, np.random.default_rng(0)), {"step": 10, "updates": 1})
     assert "40 transitions read back" in capsys.readouterr().err
+    (tmp_path / "blocked").write_text("a file where the folder would go")
+    assert replay_file.save(str(tmp_path / "blocked"), replay, {"step": 10, "updates": 1}) == 0
+    assert "could not be written" in capsys.readouterr().err

@@ -34,9 +34,21 @@ def manifest_path(out):
 
 def save(out, replay, progress):
     """Write the stored transitions of `replay` (or of the buffer it draws from) to OUT/replay/,
-    tied to the checkpoint of progress["step"]. The old manifest goes first, so that a stop
-    half-way through leaves no buffer that looks whole."""
-    storage = getattr(replay, "storage", replay)  # prioritized replay keeps its transitions in a ReplayBuffer
+    tied to the checkpoint of progress["step"], and say so; return how many it wrote. Where the
+    disk refuses (full, say), say that instead and return 0: the checkpoint is written already,
+    and the next resume refills."""
+    try:
+        written = write(out, getattr(replay, "storage", replay), progress)  # prioritized replay wraps a ReplayBuffer
+    except OSError as error:
+        say(f"the replay buffer could not be written to {folder_in(out)} ({error.strerror or error}); "
+            "the checkpoint is saved, and the next resume refills")
+        return 0
+    say(f"replay buffer: {written} transitions written to {folder_in(out)}")
+    return written
+
+
+def write(out, storage, progress):
+    """The old manifest goes first, so that a stop half-way through leaves no buffer that looks whole."""
     folder = folder_in(out)
     os.makedirs(folder, exist_ok=True)
     if os.path.exists(manifest_path(out)):
