@@ -303,13 +303,7 @@ def copy_model(source, destination):
 
 
 def write_card(model_path, card):
-    text = json.dumps(card, indent=2, sort_keys=True) + "\n"
-
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-
-    bot_common.atomic_write(card_path(model_path), write)
+    bot_common.atomic_write_text(card_path(model_path), json.dumps(card, indent=2, sort_keys=True) + "\n")
 
 
 def read_card(model_path):

@@ -58,6 +58,15 @@ def atomic_write(path, write):
         raise
 
 
+def atomic_write_text(path, text):
+    """Write `text` to `path` atomically (atomic_write)."""
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    atomic_write(path, write)
+
+
 # --- the tutorial's reports ----------------------------------------------------------------
 
 def report_line(rewards, episode):

@@ -61,18 +61,13 @@ def write(out, storage, progress):
         bot_common.atomic_write(path, lambda tmp, array=array: write_array(tmp, array))
     manifest = {"format": FORMAT, "step": progress["step"], "updates": progress["updates"],
                 "games": storage.n_envs, "capacity": storage.capacity, "pos": storage.pos, "size": storage.size}
-    bot_common.atomic_write(manifest_path(out), lambda tmp: write_json(tmp, manifest))
+    bot_common.atomic_write_text(manifest_path(out), json.dumps(manifest))
     return storage.size * storage.n_envs
 
 
 def write_array(tmp, array):
     with open(tmp, "wb") as f:  # np.save would add ".npy" to the temporary file's name
         np.save(f, array)
-
-
-def write_json(tmp, value):
-    with open(tmp, "w") as f:
-        json.dump(value, f)
 
 
 def load(out, replay, progress):
@@ -102,8 +97,8 @@ def load(out, replay, progress):
         for field, array in arrays.items():
             getattr(replay, field)[:, :size] = array  # read through the map, a part at a time
     except (OSError, ValueError) as error:
-        for field in FIELDS:
-            getattr(replay, field)[:] = 0
+        for field in FIELDS:  # only these slots may have been written: the rest is still untouched zeros
+            getattr(replay, field)[:, :size] = 0
         say(f"the replay buffer kept in {folder_in(out)} is damaged ({error!s:.60}): refilling")
         return 0
     replay.pos, replay.size = manifest["pos"], size
