@@ -131,4 +131,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    bot_common.quit_quietly_when_output_closes()
     main()

@@ -3,6 +3,7 @@
 import argparse
 import os
 import random
+import signal
 import sys
 import tempfile
 
@@ -214,6 +215,13 @@ def make_parser(description, episodes, seed=0):
     parser.add_argument("--seed", type=seed_int, default=seed,
                         help=f"seed for random, numpy, torch and the environment (default {seed})")
     return parser
+
+
+def quit_quietly_when_output_closes():
+    """Let a script whose output is piped into `head` (or any reader that stops early) end
+    silently, as other command-line tools do, instead of with a BrokenPipeError traceback."""
+    if hasattr(signal, "SIGPIPE"):  # not on Windows, where there is no such signal
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
 
 
 def fail(message, code=1):

@@ -1,6 +1,9 @@
 """bot_3, bot_4, bot_5: output format, determinism, learning, options and bad input."""
 
+import os
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -10,6 +13,7 @@ import bot_3_q_table
 import bot_4_q_network
 import bot_5_ls
 import bot_common
+from conftest import ROOT
 
 BOTS = ["bot_3_q_table.py", "bot_4_q_network.py", "bot_5_ls.py"]
 REPORT = re.compile(r"^100-ep Average: \d+\.\d\d \. Best 100-ep Average: \d+\.\d\d \. "
@@ -134,3 +138,12 @@ def test_ridge_refit_is_the_closed_form_solution():
     x = np.eye(16)[states]
     closed = np.linalg.inv(x.T @ x + 1e-3 * np.eye(16)) @ x.T @ labels
     np.testing.assert_allclose(model.w, 0.5 * closed + 0.5 * before, rtol=1e-8)
+
+
+def test_output_piped_into_a_reader_that_stops_early_ends_quietly():
+    # a report line per episode is far more than a pipe holds, so the bot writes on after head has gone
+    script = os.path.join(ROOT, "bot_3_q_table.py")
+    result = subprocess.run(f'"{sys.executable}" "{script}" --report-every 1 | head -1', shell=True,
+                            capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert REPORT.match(result.stdout.strip())
+    assert result.stderr == ""
