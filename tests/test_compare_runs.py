@@ -26,8 +26,10 @@ def test_scores_at_equal_frames_and_hours(tmp_path, capsys):
     compare_runs.main([str(tmp_path / "fast"), str(tmp_path / "slow"), "--hours-every", "0.25",
                        "--png", str(tmp_path / "runs.png")])
     out = capsys.readouterr().out
-    assert "| fast | 100 |" in out  # by frames: the slower run reaches 1.5M, so one column
+    assert "| fast | 100 |" in out  # by frames: the slower run reaches 1.5M, so one point
     assert "| slow | 50 |" in out
+    # and the window that ends where the slower run ends, (0.5M, 1.5M]: (100 + 3 * 200) / 4 and (2 * 50 + 80) / 3
+    assert "| 1M | 0.50M-1.50M |" in out and "| fast | 100 | 175 |" in out and "| slow | 50 | 60 |" in out
     assert "| fast | 100 | 300 |" in out and "| slow | - | 50 |" in out  # by hours: slow has no game by 0.25 h
     assert "fast: 2.00M frames in 0.50 training hours" in out
     fast = compare_runs.read_run(str(tmp_path / "fast"))

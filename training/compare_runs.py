@@ -3,10 +3,11 @@
     python -m training.compare_runs models/pilot-iqn models/pilot-qr --png models/pilots.png
 
 Each figure is the mean score of the training games (epsilon-greedy, all lives) that ended in a
-window before the point: the last --frames-window emulator frames, or the last --hours-window
-training hours. Rows of train_log.csv are 10,000 steps each; a row's games are weighted by how
-many ended in it, so a figure is the mean over those games, not over rows. A run that has not
-reached a point shows "-".
+window before the point: the last --frames-every million emulator frames, or the last
+--hours-every training hours; the last column is the window that ends where the second-longest
+run ends. Rows of train_log.csv are 10,000 steps each; a row's games are weighted by how many
+ended in it, so a figure is the mean over those games, not over rows. A run that has not reached
+a point shows "-".
 """
 
 import argparse
@@ -46,8 +47,11 @@ def window_mean(run, column, end, width):
     return float(np.average(run[inside, 3], weights=run[inside, 2]))
 
 
-def table(runs, column, points, width, labels):
-    """Markdown: one row per run, one column per point."""
+def table(runs, column, points, width, labels, end, end_label):
+    """Markdown: one row per run, one column per point, and a last one for the window that ends
+    where the second-longest run ends (`end`), unless a point already lies there."""
+    if len(points) and points[-1] < end:
+        points, labels = np.append(points, end), labels + [end_label]
     if not len(points):
         return "(no point yet: the second-longest run has not reached the first)"
     lines = ["| run | " + " | ".join(labels) + " |",
@@ -102,9 +106,12 @@ def main(argv=None):
         frames = np.arange(1, int(reach(0) / 1e6 / args.frames_every) + 1) * args.frames_every
         hours = np.arange(1, int(reach(1) / args.hours_every) + 1) * args.hours_every
         print(f"Mean training-game score over the last {args.frames_every:g}M frames before each point:\n")
-        print(table(runs, 0, frames * 1e6, args.frames_every * 1e6, [f"{x:g}M" for x in frames]))
+        end = reach(0) / 1e6
+        print(table(runs, 0, frames * 1e6, args.frames_every * 1e6, [f"{x:g}M" for x in frames],
+                    reach(0), f"{end - args.frames_every:.2f}M-{end:.2f}M"))
         print(f"\nMean training-game score over the last {args.hours_every:g} training hours before each point:\n")
-        print(table(runs, 1, hours, args.hours_every, [f"{x:g} h" for x in hours]))
+        print(table(runs, 1, hours, args.hours_every, [f"{x:g} h" for x in hours],
+                    reach(1), f"{reach(1) - args.hours_every:.2f}-{reach(1):.2f} h"))
         for name, run in runs.items():
             print(f"\n{name}: {run[-1, 0] / 1e6:.2f}M frames in {run[-1, 1]:.2f} training hours", end="")
         print()
