@@ -259,6 +259,29 @@ def test_impala_torso_trains_resumes_and_plays(run, tmp_path):
     play_lines(run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 50), 1)
 
 
+def test_games_that_end_between_a_log_row_and_a_stop_reach_the_next_row(run, tmp_path):
+    """A stop between two log rows loses no game's score: the checkpoint keeps the scores of
+    the games that ended since the last row, and the resumed run's first row reports them."""
+    out, tiny = tmp_path / "run", [str(v) for v in TINY]
+    tiny[tiny.index("--steps") + 1] = "3600"
+    tiny[tiny.index("--log-every") + 1] = "4000"  # no row before the stop: every game so far is pending
+    first = run("bot_6_train.py", "--out", out, *tiny)
+    assert first.returncode == 0, first.stderr
+    assert read_rows(out / "train_log.csv") == []
+    progress = read_checkpoint(out)["progress"]
+    pending = progress["window_scores"]
+    # 900 steps of each of 4 games: random play ends a game of Space Invaders in 390-1090 steps
+    assert progress["games"] >= 1 and len(pending) == progress["games"]
+    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 4000)
+    assert resumed.returncode == 0, resumed.stderr
+    [row] = read_rows(out / "train_log.csv")
+    assert int(row["step"]) == 4000 and int(row["games"]) >= progress["games"]
+    assert float(row["score_min"]) <= min(pending) and float(row["score_max"]) >= max(pending)
+    if int(row["games"]) == progress["games"]:  # no game ended after the resume: the row is the stopped run's
+        assert float(row["score_mean"]) == round(float(np.mean(pending)), 1)
+    assert read_checkpoint(out)["progress"]["window_scores"] == []  # its last row reported everything
+
+
 def test_old_log_rows_get_the_scheduled_values(tmp_path):
     """A train_log.csv written before the scheduled options' columns gets them filled in from the schedules."""
     old_fields = [f for f in logs.TRAIN_FIELDS if f not in options.SCHEDULED]

@@ -21,6 +21,8 @@ class Records:
         logs.start_logs(args.out, progress["step"], args.schedules)
         self.stopwatch = logs.Stopwatch(progress)
         self.window = logs.LogWindow(progress["step"], self.stopwatch)
+        # games that ended after the last log row and before the checkpoint go in the next row
+        self.window.scores += progress.pop("window_scores", [])
         self.start_step, self.last_checkpoint = progress["step"], self.stopwatch.hours()
         self.bar = tqdm(total=args.steps, initial=progress["step"], unit="step", dynamic_ncols=True,
                         mininterval=1.0 if sys.stderr.isatty() else 30.0, desc="training")
@@ -52,7 +54,9 @@ class Records:
     def checkpoint(self):
         self.stopwatch.bank()
         self.progress["updates"] = self.learner.updates  # the learner counts them; the checkpoint keeps them
-        checkpoint.save(self.args.out, self.args, self.progress, self.learner, self.rng)
+        window_scores = [float(score) for score in self.window.scores]  # counted in "games", not yet logged
+        checkpoint.save(self.args.out, self.args, dict(self.progress, window_scores=window_scores),
+                        self.learner, self.rng)
         self.last_checkpoint = self.stopwatch.hours()
 
     def close(self):
