@@ -195,6 +195,7 @@ TORSOS = {
     "impala": "IMPALA's residual network: three stacks of a convolution, a max pool and two residual "
               "blocks, 16, 32 and 32 channels (3872 features)",
 }
+TORSO_NAMES = {"nature": "Nature DQN", "impala": "IMPALA"}  # the same torsos, named short (curves' titles)
 IMPALA_CHANNELS = (16, 32, 32)
 
 

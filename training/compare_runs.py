@@ -102,16 +102,17 @@ def main(argv=None):
             raise bot_common.UserError("a run has no scored rows yet: " +
                                        ", ".join(name for name, run in runs.items() if not len(run)))
         # the tables go as far as the second-longest run: beyond it there is nothing to compare
-        reach = lambda column: sorted(run[-1, column] for run in runs.values())[-min(2, len(runs))]
-        frames = np.arange(1, int(reach(0) / 1e6 / args.frames_every) + 1) * args.frames_every
-        hours = np.arange(1, int(reach(1) / args.hours_every) + 1) * args.hours_every
+        frames_end, hours_end = (sorted(run[-1, column] for run in runs.values())[-min(2, len(runs))]
+                                 for column in (0, 1))
+        frames = np.arange(1, int(frames_end / 1e6 / args.frames_every) + 1) * args.frames_every
+        hours = np.arange(1, int(hours_end / args.hours_every) + 1) * args.hours_every
         print(f"Mean training-game score over the last {args.frames_every:g}M frames before each point:\n")
-        end = reach(0) / 1e6
+        end = frames_end / 1e6
         print(table(runs, 0, frames * 1e6, args.frames_every * 1e6, [f"{x:g}M" for x in frames],
-                    reach(0), f"{end - args.frames_every:.2f}M-{end:.2f}M"))
+                    frames_end, f"{end - args.frames_every:.2f}M-{end:.2f}M"))
         print(f"\nMean training-game score over the last {args.hours_every:g} training hours before each point:\n")
         print(table(runs, 1, hours, args.hours_every, [f"{x:g} h" for x in hours],
-                    reach(1), f"{reach(1) - args.hours_every:.2f}-{reach(1):.2f} h"))
+                    hours_end, f"{hours_end - args.hours_every:.2f}-{hours_end:.2f} h"))
         for name, run in runs.items():
             print(f"\n{name}: {run[-1, 0] / 1e6:.2f}M frames in {run[-1, 1]:.2f} training hours", end="")
         print()

@@ -105,12 +105,9 @@ def evaluate(online, args, progress, stopwatch, device):
     plot(args)
 
 
-TORSO_NAMES = {"nature": "Nature DQN", "impala": "IMPALA"}  # as the curves' titles name them
-
-
 def plot(args):
     logs.plot_curve(logs.train_log(args.out), logs.eval_log(args.out), logs.curve(args.out),
-                    title=f"{args.env}, {atari_model.HEADS[args.head]} on the {TORSO_NAMES[args.torso]} torso")
+                    title=f"{args.env}, {atari_model.HEADS[args.head]} on the {atari_model.TORSO_NAMES[args.torso]} torso")
 
 
 def export_last(args, build_network):
