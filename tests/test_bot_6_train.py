@@ -17,7 +17,7 @@ import atari_model
 import bot_6_train
 from conftest import ROOT
 from test_bot_6 import play_lines
-from training import checkpoint, logs, options
+from training import checkpoint, logs, models, options
 
 
 def read_rows(path):
@@ -47,6 +47,9 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130, stderr
     assert "Traceback" not in stderr
+    arithmetic = "bf16 autocast" if models.use_bf16("auto", atari_model.pick_device("auto")) else "float32"
+    said = [line for line in stderr.splitlines() if line.startswith("training on ")]
+    assert len(said) == 1 and "CPU cores" in said[0] and said[0].endswith(f", in {arithmetic} (--precision auto)")
     assert "interrupted at step" in stderr.strip().splitlines()[-1] and "--resume" in stderr
     state = read_checkpoint(out)
     stopped = state["progress"]["step"]

@@ -34,8 +34,9 @@ def evaluated_networks(out):
 def use_bf16(precision, device):
     """bf16 compute (weights stay float32) where the hardware has it: AMX or AVX512-BF16 CPUs, GPUs.
 
-    On this project's 2-core Xeon it makes a gradient update about 1.5 times faster; elsewhere
-    on a CPU it would be slower than float32, so 'auto' keeps float32 there.
+    On a 2-core Xeon with AMX it makes a gradient update about 1.5 times faster; on a CPU without
+    bf16 instructions (AVX2 only, as some AMD EPYCs) it would be emulated, slower than float32, so
+    'auto' keeps float32 there.
     """
     if precision == "fp32":
         return False
