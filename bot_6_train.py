@@ -351,10 +351,10 @@ def train(args):
     device = atari_model.pick_device(args.device)
     args.bf16 = models.use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
-    # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got
-    print(f"training on {models.hardware()}, in {'bf16 autocast' if args.bf16 else 'float32'} "
-          f"(--precision {args.precision})", file=sys.stderr, flush=True)
     learner, games, replay, progress, rng, fill = start(args, device)  # (1)
+    # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got
+    print(f"training on {models.note_machine(progress, args)} (--precision {args.precision})",
+          file=sys.stderr, flush=True)
     records = Records(args, progress, learner, rng, device)  # logs, evaluations, checkpoints
     stopping = []
     handlers = {s: signal.signal(s, lambda signum, frame: stopping.append(signum))

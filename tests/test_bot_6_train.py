@@ -1,5 +1,6 @@
 """bot_6_train: interrupt and resume, determinism, refills, options, recipes and schedules, checkpoints, heads."""
 
+import argparse
 import csv
 import glob
 import json
@@ -49,7 +50,8 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     assert "Traceback" not in stderr
     arithmetic = "bf16 autocast" if models.use_bf16("auto", atari_model.pick_device("auto")) else "float32"
     said = [line for line in stderr.splitlines() if line.startswith("training on ")]
-    assert len(said) == 1 and "CPU cores" in said[0] and said[0].endswith(f", in {arithmetic} (--precision auto)")
+    assert len(said) == 1 and "CPU cores" in said[0] and said[0].endswith(f", {arithmetic} (--precision auto)")
+    machine = said[0][len("training on "):-len(" (--precision auto)")]
     assert "interrupted at step" in stderr.strip().splitlines()[-1] and "--resume" in stderr
     state = read_checkpoint(out)
     stopped = state["progress"]["step"]
@@ -78,6 +80,7 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     model = out / "SpaceInvaders-v0.safetensors"
     card = atari_model.read_card(str(model))
     assert card["env"] == "SpaceInvaders-v0" and card["trained_steps"] > 0
+    assert card["trained_on"] == [[0, machine]] == state["progress"]["machines"]  # the resume found the same machine
     assert round(card["training_eval"]["best_mean"], 1) == card["evaluation"]["mean"]  # it is the best
     if card["trained_steps"] > stopped:
         assert card["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
@@ -283,6 +286,18 @@ def test_games_that_end_between_a_log_row_and_a_stop_reach_the_next_row(run, tmp
     if int(row["games"]) == progress["games"]:  # no game ended after the resume: the row is the stopped run's
         assert float(row["score_mean"]) == round(float(np.mean(pending)), 1)
     assert read_checkpoint(out)["progress"]["window_scores"] == []  # its last row reported everything
+
+
+def test_a_resume_on_another_machine_adds_a_point():
+    args = argparse.Namespace(bf16=False)
+    progress = {"step": 0}
+    here = models.note_machine(progress, args)
+    assert here.endswith(", float32") and progress["machines"] == [[0, here]]
+    progress["step"] = 5000
+    assert models.note_machine(progress, args) == here and progress["machines"] == [[0, here]]
+    progress["machines"] = [[0, "2 CPU cores (another CPU), no GPU, bf16 autocast"]]  # as a checkpoint from elsewhere
+    models.note_machine(progress, args)
+    assert progress["machines"] == [[0, "2 CPU cores (another CPU), no GPU, bf16 autocast"], [5000, here]]
 
 
 def test_old_log_rows_get_the_scheduled_values(tmp_path):

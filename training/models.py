@@ -49,6 +49,17 @@ def use_bf16(precision, device):
     return supported
 
 
+def note_machine(progress, args):
+    """This start's machine and arithmetic, added to progress["machines"] ([[step, machine], ...],
+    kept in the checkpoint) where they differ from the last start's: a run resumed on another
+    computer says so in its cards. Returns the description."""
+    machine = f"{hardware()}, {'bf16 autocast' if args.bf16 else 'float32'}"
+    machines = progress.setdefault("machines", [])  # a checkpoint older than the list begins it here
+    if not machines or machines[-1][1] != machine:
+        machines.append([progress["step"], machine])
+    return machine
+
+
 def hardware():
     cpu = platform.machine()
     try:
@@ -72,9 +83,11 @@ def model_card(args, progress):
     run_options = options.run_options(args)
     run_options.update({key: schedules[key + "_schedule"][-1][1] for key in options.SCHEDULED})
     return {"env": args.env, "trained_steps": trained["step"], "trained_frames": trained["frames"],
-            "training_hours": round(trained["hours"], 3), "hardware": hardware(),
+            "training_hours": round(trained["hours"], 3),
+            # from which step on it learned on which machine, in which arithmetic (a start before its last update)
+            "trained_on": [point for n, point in enumerate(progress.get("machines", []))
+                           if n == 0 or point[0] < trained["step"]],
             "algorithm": f"{atari_model.HEADS[args.head]}, n-step returns, replay buffer, target network",
-            "training_precision": "bf16 autocast" if args.bf16 else "fp32",
             "training_options": run_options, **schedules,
             "training_eval": {"games": args.eval_games, "best_mean": progress["best_eval"]}}
 
