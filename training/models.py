@@ -76,20 +76,23 @@ def model_card(args, progress):
     """What the JSON card beside a model says of its training: how far the network had learned
     (a network evaluated while the buffer refills is the one of the last update, before the
     start), and the options and schedules it learned with (a schedule's points after its last
-    update are left out)."""
+    update are left out, and so are the machines of starts after it)."""
     trained = checkpoint.trained_so_far(progress)
-    schedules = {key + "_schedule": [point for n, point in enumerate(args.schedules[key])
-                                     if n == 0 or point[0] < trained["step"]] for key in options.SCHEDULED}
+    schedules = {key + "_schedule": learned_under(args.schedules[key], trained["step"]) for key in options.SCHEDULED}
     run_options = options.run_options(args)
     run_options.update({key: schedules[key + "_schedule"][-1][1] for key in options.SCHEDULED})
     return {"env": args.env, "trained_steps": trained["step"], "trained_frames": trained["frames"],
             "training_hours": round(trained["hours"], 3),
-            # from which step on it learned on which machine, in which arithmetic (a start before its last update)
-            "trained_on": [point for n, point in enumerate(progress.get("machines", []))
-                           if n == 0 or point[0] < trained["step"]],
+            "trained_on": learned_under(progress.get("machines", []), trained["step"]),  # [[step, machine], ...]
             "algorithm": f"{atari_model.HEADS[args.head]}, n-step returns, replay buffer, target network",
             "training_options": run_options, **schedules,
             "training_eval": {"games": args.eval_games, "best_mean": progress["best_eval"]}}
+
+
+def learned_under(points, trained_step):
+    """The points of a [[step, value], ...] list that the network learned under: the first, and
+    those from before its last update."""
+    return [point for n, point in enumerate(points) if n == 0 or point[0] < trained_step]
 
 
 def evaluate(online, args, progress, stopwatch, device):
@@ -129,7 +132,6 @@ def export_last(args, build_network):
     build_network(args, n_actions): the trainer's network for the run's options."""
     state = checkpoint.load(args.out)
     options.restore(args, state, renew=False)  # the card tells how the checkpoint was trained
-    args.bf16 = use_bf16(args.precision, atari_model.pick_device(args.device))
     network = build_network(args, int(state["online"]["head.bias"].numel()) // outputs_per_action(args))
     network.load_state_dict(state["online"])
     path = os.path.join(args.out, "last.safetensors")
