@@ -93,7 +93,7 @@ def test_averaged_screen_changes_the_picture_not_the_game():
         atari_model.make_env("FrozenLake-v1", "average")
 
 
-def test_model_files_keep_their_screen(run, tmp_path):
+def test_model_files_keep_their_screen(run_here, tmp_path):
     network = atari_model.QNetwork(6, 5, screen="average")
     path = str(tmp_path / "average.safetensors")
     atari_model.save_model(network, path, {"env": "SpaceInvaders-v0"})
@@ -108,13 +108,13 @@ def test_model_files_keep_their_screen(run, tmp_path):
                                       "network": '{"n_actions": 6, "n_quantiles": 5}'})
     with pytest.raises(atari_model.ModelError, match="no valid network description"):
         atari_model.load_model(odd)
-    refused = run("bot_6_dqn.py", "--model", path, "--screen", "last", "--save-score")
+    refused = run_here("bot_6_dqn.py", "--model", path, "--screen", "last", "--save-score")
     assert refused.returncode == 2 and "--save-score" in refused.stderr.strip().splitlines()[-1]
     # by default a network sees the screen it was trained on
-    shown = {screen: run("bot_6_dqn.py", "--model", path, "--screen", screen, "--episodes", 1, "--max-steps", 300,
-                         "--epsilon", 0).stdout for screen in ("average", "model")}
+    shown = {screen: run_here("bot_6_dqn.py", "--model", path, "--screen", screen, "--episodes", 1,
+                              "--max-steps", 300, "--epsilon", 0).stdout for screen in ("average", "model")}
     assert shown["model"].splitlines()[:-1] == shown["average"].splitlines()[:-1]  # the timing line aside
-    not_atari = run("bot_6_dqn.py", "--env", "FrozenLake-v1", "--model", path, "--episodes", 1)
+    not_atari = run_here("bot_6_dqn.py", "--env", "FrozenLake-v1", "--model", path, "--episodes", 1)
     assert not_atari.returncode == 1 and "not an Atari game" in not_atari.stderr.strip().splitlines()[-1]
 
 
@@ -168,10 +168,10 @@ def bad_models(tmp_path):
     ("random", "not a readable safetensors model"), ("pickled", "not a readable safetensors model"),
     ("foreign", f"not a {atari_model.FORMAT} model"), ("shapes", "do not match the network"),
     ("undescribed", "no valid network description")])
-def test_bad_model_files(run, tmp_path, name, message):
+def test_bad_model_files(run_here, tmp_path, name, message):
     marker = bad_models(tmp_path)
     path = tmp_path / f"{name}.safetensors"
-    result = run("bot_6_dqn.py", "--episodes", 1, "--model", path)
+    result = run_here("bot_6_dqn.py", "--episodes", 1, "--model", path)
     assert result.returncode == 1
     assert "Traceback" not in result.stderr
     last = result.stderr.strip().splitlines()[-1]
@@ -180,13 +180,13 @@ def test_bad_model_files(run, tmp_path, name, message):
     assert not marker.exists()
 
 
-def test_bad_options(run):
+def test_bad_options(run_here):
     for args in (["--episodes", "0"], ["--record", "x.png"], ["--env", "Nope-v0"], ["--seed", "-1"]):
-        result = run("bot_6_dqn.py", *args)
+        result = run_here("bot_6_dqn.py", *args)
         assert result.returncode != 0 and "Traceback" not in result.stderr
         assert "error" in result.stderr.strip().splitlines()[-1]
     for args, message in ((["--steps", "0"], "--steps"), (["--export", "--average", "2"], "not allowed with")):
-        result = run("bot_6_train.py", *args)
+        result = run_here("bot_6_train.py", *args)
         assert result.returncode == 2 and "Traceback" not in result.stderr
         assert message in result.stderr.strip().splitlines()[-1]
 
@@ -205,9 +205,9 @@ def test_save_score_writes_the_card(run, tmp_path):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
-def test_cuda_without_gpu(run):
+def test_cuda_without_gpu(run_here):
     for script in ("bot_6_dqn.py", "bot_6_train.py"):
-        result = run(script, "--device", "cuda", *(["--out", "/nonexistent/x"] if "train" in script else []))
+        result = run_here(script, "--device", "cuda", *(["--out", "/nonexistent/x"] if "train" in script else []))
         assert result.returncode == 1 and "Traceback" not in result.stderr
         assert result.stderr.strip().splitlines()[-1] == \
             "error: --device cuda was asked for, but torch sees no CUDA GPU"

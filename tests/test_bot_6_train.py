@@ -30,11 +30,13 @@ def read_checkpoint(out):
     return checkpoint.read(os.path.join(str(out), checkpoint.NAME))
 
 
+# Small runs: batches of 8 (the defaults' 64 would make updates most of a test's time) and short evaluation games.
 TINY = ["--threads", 1, "--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800, "--num-envs", 4,
-        "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 300, "--log-every", 400, "--epsilon-steps", 2000]
+        "--batch-size", 8, "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 100, "--log-every", 400,
+        "--epsilon-steps", 2000]
 
 
-def test_train_interrupt_resume_and_play(run, tmp_path):
+def test_train_interrupt_resume_and_play(run, run_here, tmp_path):
     out = tmp_path / "run"
     command = [sys.executable, os.path.join(ROOT, "bot_6_train.py"), "--out", str(out), *map(str, TINY)]
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -57,7 +59,7 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     stopped = state["progress"]["step"]
     assert 800 <= stopped < 3200 and state["progress"]["updates"] > 0
 
-    again = run("bot_6_train.py", "--out", out, *TINY)  # a second start without --resume is refused
+    again = run_here("bot_6_train.py", "--out", out, *TINY)  # a second start without --resume is refused
     assert again.returncode == 1 and "--resume" in again.stderr.strip().splitlines()[-1]
 
     # the resumed run goes on at a lower learning rate and a higher replay ratio, and says so
@@ -96,19 +98,19 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     assert len(copies) == 1 and atari_model.read_card(str(out / "evaluated" / copies[0])) == card  # the best is one
     for name in evaluated[1::2]:  # a card gives how far its network had learned, never past its evaluation
         assert 0 < atari_model.read_card(str(out / "evaluated" / name))["trained_steps"] <= int(name[5:14])
-    played = run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100)
+    played = run_here("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100)
     play_lines(played, 1)
 
     # the last network, not the best; its card tells how it was trained, whatever the command line says
-    exported = run("bot_6_train.py", "--out", out, "--export", "--learning-rate", 1)
+    exported = run_here("bot_6_train.py", "--out", out, "--export", "--learning-rate", 1)
     assert exported.returncode == 0, exported.stderr
     last = out / "last.safetensors"
     card = atari_model.read_card(str(last))
     assert card["trained_steps"] == 3200 and card["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
     assert card["training_options"]["learning_rate"] == 5e-5
-    play_lines(run("bot_6_dqn.py", "--model", last, "--episodes", 1, "--max-steps", 50), 1)
+    play_lines(run_here("bot_6_dqn.py", "--model", last, "--episodes", 1, "--max-steps", 50), 1)
 
-    averaged = run("bot_6_train.py", "--out", out, "--average", 2)  # the mean of both evaluated networks
+    averaged = run_here("bot_6_train.py", "--out", out, "--average", 2)  # the mean of both evaluated networks
     assert averaged.returncode == 0, averaged.stderr
     average = out / "average.safetensors"
     card = atari_model.read_card(str(average))
@@ -117,18 +119,18 @@ def test_train_interrupt_resume_and_play(run, tmp_path):
     first, second = (atari_model.load_model(str(out / "evaluated" / name)).state_dict() for name in evaluated[1::2])
     mean = atari_model.load_model(str(average)).state_dict()
     assert all(torch.allclose(mean[k], (first[k] + second[k]) / 2) for k in mean)
-    play_lines(run("bot_6_dqn.py", "--model", average, "--episodes", 1, "--max-steps", 50), 1)
-    too_many = run("bot_6_train.py", "--out", out, "--average", 3)
+    play_lines(run_here("bot_6_dqn.py", "--model", average, "--episodes", 1, "--max-steps", 50), 1)
+    too_many = run_here("bot_6_train.py", "--out", out, "--average", 3)
     assert too_many.returncode == 1 and "holds 2 evaluated networks" in too_many.stderr.strip().splitlines()[-1]
 
 
-@pytest.mark.parametrize("head", ["qr", "iqn"])
-def test_training_is_deterministic(run, tmp_path, head):
-    """The same seed gives the same games, losses and weights (timing columns aside); IQN's
-    sampled fractions come from the seeded generator too."""
+def test_training_is_deterministic(run, tmp_path):
+    """The same seed gives the same games, losses and weights (timing columns aside). Run with the
+    IQN head: besides the games, the exploration and the replay's samples that every head shares,
+    its sampled fractions must come from the seeded generator too."""
     short = ["--threads", 1, "--steps", 1200, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
-             "--eval-every", 1200, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
-             "--epsilon-steps", 800, "--seed", 3, "--head", head]
+             "--batch-size", 8, "--eval-every", 1200, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
+             "--epsilon-steps", 800, "--seed", 3, "--head", "iqn"]
     runs = []
     for name in ("a", "b"):
         result = run("bot_6_train.py", "--out", tmp_path / name, *short)
@@ -142,7 +144,7 @@ def test_training_is_deterministic(run, tmp_path, head):
     assert all(torch.equal(state_a["online"][k], state_b["online"][k]) for k in state_a["online"])
 
 
-def test_resume_refills_the_buffer_before_learning(run, tmp_path):
+def test_resume_refills_the_buffer_before_learning(run, run_here, tmp_path):
     """--refill: a resumed run stores that many steps before its first update, evaluates the
     network it began with once (its card: the training of that network, not the refill's), and
     is refused without --resume or beyond the buffer."""
@@ -183,13 +185,13 @@ def test_resume_refills_the_buffer_before_learning(run, tmp_path):
     assert state["progress"]["learning_rate_schedule"] == [[0, 1e-4], [3200, 2e-5]]
     assert len(read_rows(out / "eval_log.csv")) == 5  # the 3200 network is not evaluated again at 3600
     # the network never learned at the new rate, and its card says so
-    assert run("bot_6_train.py", "--out", out, "--export").returncode == 0
+    assert run_here("bot_6_train.py", "--out", out, "--export").returncode == 0
     card = atari_model.read_card(str(out / "last.safetensors"))
     assert card["trained_steps"] == 3200 and card["trained_frames"] == int(rows[3200]["frames"])
     assert card["learning_rate_schedule"] == [[0, 1e-4]] and card["training_options"]["learning_rate"] == 1e-4
     for args, message in ((["--resume", "--refill", 4001, "--steps", 4000], "holds 4000 transitions"),
                           (["--refill", 10], "--refill is for --resume")):
-        refused = run("bot_6_train.py", "--out", out, *args)
+        refused = run_here("bot_6_train.py", "--out", out, *args)
         assert refused.returncode == 1 and "Traceback" not in refused.stderr
         assert message in refused.stderr.strip().splitlines()[-1]
 
@@ -243,12 +245,12 @@ def test_resume_keeps_the_run_options():
     assert args.model_name == bot_6_train.MODEL_NAME
 
 
-def test_impala_torso_trains_resumes_and_plays(run, tmp_path):
+def test_impala_torso_trains_resumes_and_plays(run, run_here, tmp_path):
     """--torso impala: the run learns with IMPALA's convolutions, its checkpoint keeps the choice
     (a resume that names none goes on with it) and bot_6 plays its model from the file alone."""
     out = tmp_path / "run"
     tiny = ["--threads", 1, "--steps", 800, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
-            "--eval-every", 800, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
+            "--batch-size", 8, "--eval-every", 800, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
             "--epsilon-steps", 400, "--head", "iqn", "--torso", "impala"]
     result = run("bot_6_train.py", "--out", out, *tiny)
     assert result.returncode == 0, result.stderr
@@ -262,7 +264,7 @@ def test_impala_torso_trains_resumes_and_plays(run, tmp_path):
     assert resumed_state["progress"]["step"] == 1200 and resumed_state["options"]["torso"] == "impala"
     model = out / "SpaceInvaders-v0.safetensors"
     assert atari_model.read_card(str(model))["network"]["torso"] == "impala"
-    play_lines(run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 50), 1)
+    play_lines(run_here("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 50), 1)
 
 
 def test_games_that_end_between_a_log_row_and_a_stop_reach_the_next_row(run, tmp_path):
@@ -318,13 +320,13 @@ def test_old_log_rows_get_the_scheduled_values(tmp_path):
     assert options.scheduled_value([[0, 1e-4], [200, 2e-5], [500, 1e-5]], 501) == 1e-5
 
 
-def test_resume_without_checkpoint(run, tmp_path):
+def test_resume_without_checkpoint(run, run_here, tmp_path):
     result = run("bot_6_train.py", "--out", tmp_path, "--resume")
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert "no checkpoint" in result.stderr.strip().splitlines()[-1]
     for name, junk in ((checkpoint.LEGACY_NAME, b"\x80\x04garbage"), (checkpoint.NAME, b"not safetensors")):
         (tmp_path / name).write_bytes(junk)
-        result = run("bot_6_train.py", "--out", tmp_path, "--resume")
+        result = run_here("bot_6_train.py", "--out", tmp_path, "--resume")
         assert result.returncode == 1 and "Traceback" not in result.stderr
         assert "not a readable checkpoint" in result.stderr.strip().splitlines()[-1] and name in result.stderr
 
@@ -394,7 +396,7 @@ def test_double_q_lets_the_online_network_pick_the_next_action():
         assert torch.equal(learner.next_actions(next_states, next_out), by_online)
 
 
-def test_train_iqn_resume_with_new_options_and_play(run, tmp_path):
+def test_train_iqn_resume_with_new_options_and_play(run, run_here, tmp_path):
     """--head iqn trains an implicit quantile network; the head is a run option, kept on --resume,
     while the screen, the replay and the choice of the next action may change."""
     out = tmp_path / "iqn"
@@ -422,18 +424,19 @@ def test_train_iqn_resume_with_new_options_and_play(run, tmp_path):
     card = atari_model.read_card(str(model))
     assert card["algorithm"].startswith("IQN") and card["training_options"]["n_taus"] == 4
     assert card["network"] == {"n_actions": 6, "head": "iqn", "embedding_dim": 16, "n_act_taus": 8}
-    play_lines(run("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100), 1)
-    assert run("bot_6_train.py", "--out", out, "--export").returncode == 0
+    play_lines(run_here("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 100), 1)
+    assert run_here("bot_6_train.py", "--out", out, "--export").returncode == 0
     last = atari_model.load_model(str(out / "last.safetensors"))
     assert isinstance(last, atari_model.ImplicitQuantileNetwork) and last.screen == "average"
     assert atari_model.load_model(str(model)).screen == "last"  # evaluated at step 1600, before the change
 
 
-RECIPE_TINY = {"steps": 2400, "buffer_size": 4000, "learning_starts": 400, "num_envs": 4, "eval_every": 1200,
-               "eval_games": 1, "eval_max_steps": 100, "log_every": 400, "epsilon_steps": 1600, "screen": "last"}
+RECIPE_TINY = {"steps": 2400, "buffer_size": 4000, "learning_starts": 400, "num_envs": 4, "batch_size": 8,
+               "eval_every": 1200, "eval_games": 1, "eval_max_steps": 100, "log_every": 400, "epsilon_steps": 1600,
+               "screen": "last"}
 
 
-def test_recipe_fixes_a_whole_run_and_its_schedules(run, tmp_path):
+def test_recipe_fixes_a_whole_run_and_its_schedules(run, run_here, tmp_path):
     """A recipe's schedules change the options during the run, at their steps, with no hand on it."""
     recipe = tmp_path / "recipe.json"
     schedules = {"learning_rate": [[0, 1e-4], [800, 5e-5]], "train_every": [[0, 16], [1200, 8]],
@@ -464,7 +467,7 @@ def test_recipe_fixes_a_whole_run_and_its_schedules(run, tmp_path):
     assert atari_model.load_model(str(out / "evaluated" / "step-000002400.safetensors")).screen == "average"
     assert atari_model.load_model(str(out / "evaluated" / "step-000001200.safetensors")).screen == "last"
     # the command line wins over the recipe; a resumed run keeps its recipe, and refuses another
-    again = run("bot_6_train.py", "--out", out, "--resume", "--recipe", recipe)
+    again = run_here("bot_6_train.py", "--out", out, "--resume", "--recipe", recipe)
     assert again.returncode == 1 and "--recipe starts a new run" in again.stderr.strip().splitlines()[-1]
     # the recipe's refill: not for the new run (it learned from step 400 on), for each resume
     resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--threads", 1)
@@ -496,11 +499,11 @@ def test_every_committed_recipe_reads(path):
     ('{"options": {"learning_rate": [[100, 1e-4]]}}', "the first at step 0"),
     ('{"options": {"train_every": [[0, 16], [500, 8], [400, 4]]}}', "steps rising"),
     ('{"options": {"n_step": [[0, 3]]}}', "n_step: expected a whole number")])
-def test_bad_recipes_are_one_line_errors(run, tmp_path, content, message):
+def test_bad_recipes_are_one_line_errors(run_here, tmp_path, content, message):
     recipe = tmp_path / "recipe.json"
     if content is not None:
         recipe.write_text(content)
-    result = run("bot_6_train.py", "--recipe", recipe, "--out", tmp_path / "run")
+    result = run_here("bot_6_train.py", "--recipe", recipe, "--out", tmp_path / "run")
     assert result.returncode == 1 and "Traceback" not in result.stderr
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith(f"error: --recipe {recipe}") and message in last
@@ -548,7 +551,7 @@ def test_checkpoint_is_small_and_an_earlier_format_still_resumes(run, tmp_path):
     assert read_checkpoint(older)["progress"]["updates"] > state["progress"]["updates"]
 
 
-def test_hours_stop_a_run_that_resumes_for_more(run, tmp_path):
+def test_hours_stop_a_run_that_resumes_for_more(run, run_here, tmp_path):
     out = tmp_path / "run"
     short = [*map(str, TINY)]
     short[short.index("--steps") + 1] = "100000"
@@ -557,7 +560,7 @@ def test_hours_stop_a_run_that_resumes_for_more(run, tmp_path):
     assert "the run has trained its 0.002 hours (--hours)" in result.stderr
     state = read_checkpoint(out)
     assert 0.002 <= state["progress"]["hours"] < 0.004 and 0 < state["progress"]["step"] < 100000
-    refused = run("bot_6_train.py", "--out", out, "--resume")
+    refused = run_here("bot_6_train.py", "--out", out, "--resume")
     assert refused.returncode == 1 and "ask for more with --hours" in refused.stderr.strip().splitlines()[-1]
 
 

@@ -60,8 +60,8 @@ def test_map_and_slippery_options(run, script):
 @pytest.mark.parametrize("script", BOTS)
 @pytest.mark.parametrize("args", [["--episodes", "0"], ["--episodes", "-3"], ["--episodes", "abc"],
                                   ["--episodes", "2.5"], ["--seed", "x1"], ["--map", "5x5"]])
-def test_bad_input_is_one_line_error(run, script, args):
-    result = run(script, *args)
+def test_bad_input_is_one_line_error(run_here, script, args):
+    result = run_here(script, *args)
     assert result.returncode != 0
     assert "Traceback" not in result.stderr
     assert len(result.stderr.strip().splitlines()[-1]) > 0

@@ -14,6 +14,7 @@ checkpoint is written in the new format.
 import json
 import os
 import random
+import warnings
 
 import torch
 
@@ -103,7 +104,9 @@ def read(path):
 
 def read_legacy(path):
     """A checkpoint.pt of an earlier version: its tensors, target network and float32 moments as they are."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    with warnings.catch_warnings():  # a file that is no checkpoint gets one error line, not torch's warning too
+        warnings.simplefilter("ignore", UserWarning)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(state, dict) or state.get("format") != "bot_6_train-checkpoint-v1":
         raise ValueError("not a checkpoint of bot_6_train.py")
     parameters = [name for name, value in state["online"].items() if value.is_floating_point()]
