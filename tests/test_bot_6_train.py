@@ -108,6 +108,10 @@ def test_train_interrupt_resume_and_play(run, run_here, tmp_path):
     card = atari_model.read_card(str(last))
     assert card["trained_steps"] == 3200 and card["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
     assert card["training_options"]["learning_rate"] == 5e-5
+    # no update came after the evaluation at step 3200: the checkpoint's network is the one it scored
+    assert card["evaluation"] == atari_model.read_card(str(out / "evaluated" / evaluated[3]))["evaluation"]
+    scored = atari_model.load_model(str(out / "evaluated" / evaluated[3])).state_dict()
+    assert all(torch.equal(value, scored[key]) for key, value in atari_model.load_model(str(last)).state_dict().items())
     play_lines(run_here("bot_6_dqn.py", "--model", last, "--episodes", 1, "--max-steps", 50), 1)
 
     averaged = run_here("bot_6_train.py", "--out", out, "--average", 2)  # the mean of both evaluated networks
@@ -155,6 +159,8 @@ def test_resume_refills_the_buffer_before_learning(run, run_here, tmp_path):
     assert first.returncode == 0, first.stderr
     updates = read_checkpoint(out)["progress"]["updates"]
     shipped = (out / "SpaceInvaders-v0.safetensors").read_bytes()
+    assert run_here("bot_6_train.py", "--out", out, "--export").returncode == 0  # learned on after step 800's score
+    assert "evaluation" not in atari_model.read_card(str(out / "last.safetensors"))
     # a new --model-name keeps the first start's best apart from the resumed run's
     resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 1200,
                   "--model-name", "later", "--eval-every", 400)
@@ -189,6 +195,7 @@ def test_resume_refills_the_buffer_before_learning(run, run_here, tmp_path):
     card = atari_model.read_card(str(out / "last.safetensors"))
     assert card["trained_steps"] == 3200 and card["trained_frames"] == int(rows[3200]["frames"])
     assert card["learning_rate_schedule"] == [[0, 1e-4]] and card["training_options"]["learning_rate"] == 1e-4
+    assert card["evaluation"]["mean"] == float(read_rows(out / "eval_log.csv")[-1]["score_mean"])  # 3200's score
     for args, message in ((["--resume", "--refill", 4001, "--steps", 4000], "holds 4000 transitions"),
                           (["--refill", 10], "--refill is for --resume")):
         refused = run_here("bot_6_train.py", "--out", out, *args)

@@ -113,7 +113,8 @@ def evaluate(online, args, progress, stopwatch, device):
     progress["best_eval"] = max(mean, progress["best_eval"])  # before the card, which reports it
     print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
           f"(best so far {progress['best_eval']:.1f})", file=sys.stderr, flush=True)
-    card = dict(model_card(args, progress), evaluation={"games": len(scores), "mean": round(mean, 1)})
+    progress["last_evaluation"] = {"games": len(scores), "mean": round(mean, 1)}  # kept in the checkpoint
+    card = dict(model_card(args, progress), evaluation=progress["last_evaluation"])
     # every evaluated network is kept, so that a longer evaluation can choose among them later
     kept = evaluated(args.out, progress["step"])
     atari_model.save_model(online, kept, card)
@@ -129,13 +130,17 @@ def plot(args):
 
 def export_last(args, build_network):
     """Write the checkpoint's online network as OUT/last.safetensors (with its card); return the path.
-    build_network(args, n_actions): the trainer's network for the run's options."""
+    build_network(args, n_actions): the trainer's network for the run's options. Where no update
+    came after the last evaluation, the network is the one evaluated, and the card gives its score."""
     state = checkpoint.load(args.out)
     options.restore(args, state, renew=False)  # the card tells how the checkpoint was trained
     network = build_network(args, int(state["online"]["head.bias"].numel()) // outputs_per_action(args))
     network.load_state_dict(state["online"])
+    progress, card = state["progress"], model_card(args, state["progress"])
+    if "last_evaluation" in progress and progress.get("evaluated_updates") == progress["updates"]:
+        card["evaluation"] = progress["last_evaluation"]
     path = os.path.join(args.out, "last.safetensors")
-    atari_model.save_model(network, path, model_card(args, state["progress"]))
+    atari_model.save_model(network, path, card)
     return path
 
 
