@@ -60,7 +60,8 @@ def build_parser(hp):
     # the two export modes each write one file and exit, so asking for both is a mistake
     export_mode = parser.add_mutually_exclusive_group()
     export_mode.add_argument("--export", action="store_true",
-        help="write the checkpoint's current network as OUT/last.safetensors (with its card) and exit")
+        help="write the checkpoint's current network as OUT/last.safetensors and exit; its card "
+             "gives the last evaluation's score where nothing was learned after it")
     export_mode.add_argument("--average", type=pos, metavar="K", default=None,
         help="write the mean of the weights of the newest K networks in OUT/evaluated as "
              "OUT/average.safetensors (with its card) and exit")
