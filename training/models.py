@@ -95,8 +95,9 @@ def learned_under(points, trained_step):
     return [point for n, point in enumerate(points) if n == 0 or point[0] < trained_step]
 
 
-def evaluate(online, args, progress, stopwatch, device):
-    """Play EVAL_GAMES full games on the play environment; keep the network, and the best model."""
+def evaluate(learner, args, progress, stopwatch, device):
+    """Play EVAL_GAMES full games with the learner's online network; keep it, and the best model."""
+    online = learner.online
     online.eval()
     scores, _ = bot_6_dqn.play(online, args.eval_games, seed=10_000 + progress["evals"], env_id=args.env,
                                device=device, max_steps=args.eval_max_steps)
@@ -113,7 +114,9 @@ def evaluate(online, args, progress, stopwatch, device):
     progress["best_eval"] = max(mean, progress["best_eval"])  # before the card, which reports it
     print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
           f"(best so far {progress['best_eval']:.1f})", file=sys.stderr, flush=True)
-    progress["last_evaluation"] = {"games": len(scores), "mean": round(mean, 1)}  # kept in the checkpoint
+    # kept in the checkpoint: export_last gives this score while no update came after it
+    progress["last_evaluation"] = {"games": len(scores), "mean": round(mean, 1)}
+    progress["evaluated_updates"] = learner.updates
     card = dict(model_card(args, progress), evaluation=progress["last_evaluation"])
     # every evaluated network is kept, so that a longer evaluation can choose among them later
     kept = evaluated(args.out, progress["step"])

@@ -43,8 +43,7 @@ class Records:
         # while the buffer refills the network stays as it was: evaluated once, not again
         evaluation_due = crossed(progress["step"], args.num_envs, args.eval_every)
         if evaluation_due and learner.updates != progress["evaluated_updates"]:
-            models.evaluate(learner.online, args, progress, self.stopwatch, self.device)
-            progress["evaluated_updates"] = learner.updates
+            models.evaluate(learner, args, progress, self.stopwatch, self.device)
         if (self.stopwatch.hours() - self.last_checkpoint) * 60 > args.checkpoint_minutes:
             self.checkpoint()
 
@@ -72,5 +71,5 @@ class Records:
     def best_model(self):
         model = models.best_model(self.args.out, self.args.model_name)
         if not os.path.exists(model):  # a run too short to reach an evaluation still leaves a model
-            models.evaluate(self.learner.online, self.args, self.progress, self.stopwatch, self.device)
+            models.evaluate(self.learner, self.args, self.progress, self.stopwatch, self.device)
         return model
