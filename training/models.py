@@ -96,7 +96,7 @@ def learned_under(points, trained_step):
 
 
 def evaluate(learner, args, progress, stopwatch, device):
-    """Play EVAL_GAMES full games with the learner's online network; keep it, and the best model."""
+    """Play args.eval_games full games with the learner's online network; keep it, and the best model."""
     online = learner.online
     online.eval()
     scores, _ = bot_6_dqn.play(online, args.eval_games, seed=10_000 + progress["evals"], env_id=args.env,
