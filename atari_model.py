@@ -133,9 +133,13 @@ class QNetwork(nn.Module):
         """The N quantiles of each action's return, [B, A, N] (taus: the fixed fractions, unused)."""
         return self.head(self.torso(as_input(frames))).view(-1, self.n_actions, self.n_quantiles)
 
+    def quantiles(self, frames):
+        """The quantiles that Q(s, a) averages, [B, A, N], at the fractions of fractions()."""
+        return self.forward(frames)
+
     def q_values(self, frames):
         """Q(s, a), [B, A]: the mean of the quantiles."""
-        return self.forward(frames).mean(dim=2)
+        return self.quantiles(frames).mean(dim=2)
 
     def config(self):
         """What rebuilds the network: build_network(config())."""
@@ -178,10 +182,14 @@ class ImplicitQuantileNetwork(nn.Module):
         hidden = torch.relu(self.hidden(features[:, None, :] * embedded))  # [B, N, 512]
         return self.head(hidden).transpose(1, 2)  # [B, A, N]
 
+    def quantiles(self, frames):
+        """The quantiles at n_act_taus evenly spaced fractions, [B, A, K]: those acting averages."""
+        taus = midpoint_fractions(self.n_act_taus, self.head.weight.device).expand(len(frames), -1)
+        return self.forward(frames, taus)
+
     def q_values(self, frames):
         """Q(s, a), [B, A]: the mean of the quantiles at n_act_taus evenly spaced fractions."""
-        taus = midpoint_fractions(self.n_act_taus, self.head.weight.device).expand(len(frames), -1)
-        return self.forward(frames, taus).mean(dim=2)
+        return self.quantiles(frames).mean(dim=2)
 
     def config(self):
         return with_torso({"n_actions": self.n_actions, "head": "iqn", "embedding_dim": self.embedding_dim,
@@ -292,15 +300,26 @@ def save_model(network, path, card):
     preprocessing = dict(PREPROCESSING, screen=SCREENS[network.screen])
     card = dict(card, format=FORMAT, network=network.config(), preprocessing=preprocessing)
     tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
+    broken = next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+    if broken:
+        raise ModelError(f"{path} not written: the network's {broken} has non-finite weights")
     metadata = {"format": FORMAT, "network": json.dumps(network.config()), "screen": network.screen}
-    bot_common.atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
-    write_card(path, card)
+    try:
+        bot_common.atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
+        write_card(path, card)
+    except Exception as error:  # a full or read-only disk: OSError, or safetensors' own error
+        raise ModelError(f"{path} could not be written ({bot_common.why(error)}); free space there, "
+                         "or write elsewhere") from None
 
 
 def copy_model(source, destination):
     """Copy a saved model and its card byte for byte, each atomically (nothing is serialised again)."""
-    for src, dst in ((source, destination), (card_path(source), card_path(destination))):
-        bot_common.atomic_write(dst, lambda tmp, src=src: shutil.copyfile(src, tmp))
+    try:
+        for src, dst in ((source, destination), (card_path(source), card_path(destination))):
+            bot_common.atomic_write(dst, lambda tmp, src=src: shutil.copyfile(src, tmp))
+    except OSError as error:
+        raise ModelError(f"{destination} could not be written ({bot_common.why(error)}); free space there, "
+                         "or write elsewhere") from None
 
 
 def write_card(model_path, card):

@@ -8,6 +8,7 @@ says by how many standard errors of the difference the first leads each of the o
     python bot_6_compare.py models/evaluated/step-*.safetensors models/last.safetensors --episodes 32
 """
 
+import os
 import time
 
 import atari_model
@@ -60,7 +61,14 @@ def parse_args(argv):
     parser = bot_common.make_parser(__doc__.splitlines()[0], NUM_EPISODES, seed=SEED)
     parser.add_argument("models", nargs="+", metavar="MODEL", help="safetensors models to compare")
     bot_6_dqn.add_play_options(parser)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    seen = {}
+    for path in args.models:  # the same file twice would be ranked against itself
+        where = os.path.realpath(path)
+        if where in seen:
+            parser.error(f"{path} is given twice (as {seen[where]} too): name each model once")
+        seen[where] = path
+    return args
 
 
 def main(argv=None):

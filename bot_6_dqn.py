@@ -1,6 +1,7 @@
 """Bot 6 -- a deep Q-network, trained by bot_6_train.py, plays SpaceInvaders from pixels."""
 
 import os
+import sys
 import time
 
 import numpy as np
@@ -18,14 +19,16 @@ VIDEO_FPS = 20  # one video frame per agent step (2-4 emulator frames)
 
 
 def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="cpu",
-         max_steps=None, record=None, on_game_end=None):
+         max_steps=None, record=None, on_game_end=None, on_frames=None, show_values=False):
     """Play `episodes` full games side by side; return (scores in game order, frames played).
 
     Up to MAX_PARALLEL games run at once, one environment each, seeded once with seed + slot;
     when a game ends, its environment starts the next game (if any is left). max_steps caps
     the agent steps of one game (its score so far counts). record: a path for a video of
-    game 0. on_game_end(game, score) is called as each game ends. The games show the screen
-    the network was trained on (network.screen).
+    game 0. on_game_end(game, score, frames) is called as each game ends, on_frames(n) after each step
+    with the emulator frames it played in all games. show_values: the video shows beside each
+    screen the quantiles the network predicts for each action (value_panel.py). The games show the
+    screen the network was trained on (network.screen).
     """
     rng = np.random.default_rng(seed)
     envs = [atari_model.make_env(env_id, network.screen, disable_env_checker=True)
@@ -38,7 +41,8 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     game_of = list(range(len(envs)))  # which game each slot is playing
     scores = [0.0] * episodes
     steps = [0] * len(envs)
-    video = []
+    game_frames = [0] * len(envs)  # emulator frames of each slot's game so far
+    video, values = [], []  # game 0's screens; with show_values, its predictions and actions
     for slot, env in enumerate(envs):
         obs, _ = bot_common.seed_env(env, seed + slot)
         stack.reset(slot, atari_model.preprocess(obs))
@@ -49,14 +53,18 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     frames = 0
     while active:
         with torch.no_grad():
-            q = network.q_values(torch.from_numpy(stack.frames[active]).to(device))
-        actions = q.argmax(dim=1).cpu().numpy()
+            quantiles = network.quantiles(torch.from_numpy(stack.frames[active]).to(device))
+        actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
         explore = rng.random(len(active)) < epsilon
         actions[explore] = rng.integers(n_actions, size=int(explore.sum()))
-        still_active = []
+        if show_values and active[0] == 0 and game_of[0] == 0:
+            values.append((quantiles[0].float().cpu().numpy(), int(actions[0])))
+        still_active, played = [], 0
         for slot, action in zip(active, actions):
             env = envs[slot]
             obs, reward, terminated, truncated, info = env.step(int(action))
+            played += info["episode_frame_number"] - game_frames[slot]
+            game_frames[slot] = info["episode_frame_number"]
             game = game_of[slot]
             scores[game] += reward
             steps[slot] += 1
@@ -66,25 +74,40 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
             if terminated or truncated or capped:
                 frames += info["episode_frame_number"]
                 if on_game_end:
-                    on_game_end(game, scores[game])
+                    on_game_end(game, scores[game], info["episode_frame_number"])
                 if next_game >= episodes:
                     continue
-                game_of[slot], next_game, steps[slot] = next_game, next_game + 1, 0
+                game_of[slot], next_game, steps[slot], game_frames[slot] = next_game, next_game + 1, 0, 0
                 obs, _ = env.reset()
                 stack.reset(slot, atari_model.preprocess(obs))
             else:
                 stack.append(slot, atari_model.preprocess(obs))
             still_active.append(slot)
         active = still_active
+        if on_frames:
+            on_frames(played)
+    action_names = envs[0].unwrapped.get_action_meanings()
     for env in envs:
         env.close()
     if record:
+        if show_values:
+            import value_panel
+
+            video = value_panel.annotate(video, values, action_names)
         write_video(record, video)
     return scores, frames
 
 
 def write_video(path, rgb_frames):
-    """Write RGB frames as .mp4/.avi (cv2.VideoWriter) or .gif (cv2.imwriteanimation)."""
+    """Write RGB frames as .mp4/.avi (cv2.VideoWriter) or .gif (cv2.imwriteanimation); a disk that
+    refuses gives a UserError."""
+    try:
+        encode_video(path, rgb_frames)
+    except OSError as error:
+        raise bot_common.UserError(f"--record {path} could not be written ({bot_common.why(error)})") from None
+
+
+def encode_video(path, rgb_frames):
     import cv2
 
     bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in rgb_frames]
@@ -105,6 +128,43 @@ def write_video(path, rgb_frames):
         writer.release()
 
     bot_common.atomic_write(path, write)
+
+
+class GamesBar:
+    """The progress of the games on the terminal's stderr (none where stderr is not a terminal):
+    frames played, games finished, the mean score so far and the time left, estimated from the
+    frames of the finished games. The report lines ("Reward: N") go to stdout, as in the tutorial."""
+
+    def __init__(self, episodes, file=None, delay=2.0):
+        from tqdm import tqdm
+
+        self.episodes, self.ended, self.frames, self.ended_frames = episodes, [], 0, 0
+        # shown after `delay` seconds: the emulator's banner comes first
+        self.bar = tqdm(unit=" frames", unit_scale=True, dynamic_ncols=True, mininterval=0.5, file=file, delay=delay,
+                        disable=None if file is None else False, desc=f"0/{episodes} games")
+
+    def update(self, frames):
+        self.frames += frames
+        self.bar.update(frames)
+
+    def game_ended(self, game, score, frames):
+        self.bar.clear()
+        print("Reward: %d" % score, flush=True)
+        self.ended.append(score)
+        self.ended_frames += frames
+        self.bar.set_description(f"{len(self.ended)}/{self.episodes} games", refresh=False)
+        self.bar.set_postfix(mean=f"{np.mean(self.ended):.1f}", refresh=False)
+        # the games left are expected to last as long as those ended so far
+        if len(self.ended) < self.episodes:
+            self.bar.total = max(self.frames, round(self.ended_frames / len(self.ended) * self.episodes))
+        self.bar.refresh()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.bar.total = self.bar.n  # every game has ended: the bar ends full
+        self.bar.close()
 
 
 def score_summary(scores):
@@ -152,11 +212,24 @@ def parse_args(argv):
     add_play_options(parser)
     parser.add_argument("--record", metavar="PATH", default=None,
                         help="write a video of the first game (.mp4, .avi or .gif)")
+    parser.add_argument("--show-values", action="store_true",
+                        help="with --record: draw beside the screen the quantiles of the return the network "
+                             "predicts for each action, the action taken framed")
     parser.add_argument("--save-score", action="store_true",
                         help="write the measured mean and standard deviation into the model's JSON card")
     args = parser.parse_args(argv)
-    if args.record and os.path.splitext(args.record)[1].lower() not in (".mp4", ".avi", ".gif"):
-        parser.error("--record needs a path ending in .mp4, .avi or .gif")
+    if args.record:  # checked before the games: a video that cannot be written would waste them
+        folder = os.path.dirname(os.path.abspath(args.record))
+        if os.path.splitext(args.record)[1].lower() not in (".mp4", ".avi", ".gif"):
+            parser.error("--record needs a path ending in .mp4, .avi or .gif")
+        if os.path.isdir(args.record):
+            parser.error(f"--record {args.record} is a folder: give a file name in it")
+        if not os.path.isdir(folder):
+            parser.error(f"--record {args.record}: the folder {folder} does not exist; create it first")
+        if not os.access(folder, os.W_OK):
+            parser.error(f"--record {args.record}: the folder {folder} cannot be written to")
+    if args.show_values and not args.record:
+        parser.error("--show-values draws on the video: give --record PATH too")
     if args.save_score and args.screen != "model":
         parser.error("--save-score records the model's score as it plays by default: leave out --screen")
     return args
@@ -168,12 +241,15 @@ def main(argv=None):
         device = prepare_play(args)
         network = show_screen(atari_model.load_model(args.model, device), args.screen)
         start = time.perf_counter()
-        scores, frames = play(network, args.episodes, args.seed, args.env, args.epsilon, device,
-                              args.max_steps, args.record,
-                              on_game_end=lambda game, score: print("Reward: %d" % score, flush=True))
+        with GamesBar(args.episodes) as bar:
+            scores, frames = play(network, args.episodes, args.seed, args.env, args.epsilon, device,
+                                  args.max_steps, args.record, on_game_end=bar.game_ended, on_frames=bar.update,
+                                  show_values=args.show_values)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     seconds = time.perf_counter() - start
+    if args.record:
+        print(f"video of the first game written to {os.path.abspath(args.record)}", file=sys.stderr)
     bot_common.print_game_rewards(scores)
     print("Played %d frames in %.1f s: %.0f frames/s" % (frames, seconds, frames / seconds))
     if args.save_score:

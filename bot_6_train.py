@@ -60,6 +60,7 @@ SCREEN = "average"  # what the network sees of a step: the mean of its last two 
 REPLAY = "uniform"  # "uniform", or "prioritized" by each transition's last loss (training/prioritized_replay)
 PRIORITY_EXPONENT = 0.5  # prioritized: P(i) in proportion to loss_i^alpha (0: uniform) ...
 IMPORTANCE_EXPONENT = 0.5  # ... and each loss weighed by P(i)^-beta (1: unbiased), as in Dopamine's Rainbow
+MOMENT_UPDATES = 1000  # on --resume: replayed batches at learning rate 0 that re-estimate Adam's moments
 REFILL = None  # on --resume: steps stored in the emptied replay buffer before learning (None: LEARNING_STARTS)
 KEEP_REPLAY = "off"  # "on": a stop writes the replay buffer to OUT/replay/ (7 GB when full), --resume reads it back
 EVAL_EVERY = 250_000  # environment steps between evaluations on the play environment
@@ -277,6 +278,8 @@ class Learner:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=args.learning_rate, eps=args.adam_eps,
                                           fused=True)
         self.updates = 0
+        self.moments_missing = False  # a resume from a checkpoint that keeps no Adam moments sets it
+        self.stop_requested = lambda: False  # train() points it at Ctrl-C and SIGTERM, which cut re-estimating short
 
     def act(self, stacks, epsilon, rng):
         """Epsilon-greedy actions for a batch of frame stacks: argmax_a Q(s, a), or a random one."""
@@ -297,6 +300,37 @@ class Learner:
         fitted to them with the quantile Huber loss. With prioritized replay each transition's
         loss is weighed by its importance weight, and becomes its new priority.
         """
+        if self.moments_missing:
+            self.estimate_moments(replay)
+        loss = self.gradient_step(replay)
+        self.updates += 1
+        if self.updates % self.args.target_update == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return loss
+
+    def estimate_moments(self, replay):
+        """Adam's moments, which the checkpoint leaves out, from MOMENT_UPDATES gradient steps at
+        learning rate 0: the weights stay as they are while, for each parameter,
+
+            m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2,
+
+        and Adam's bias correction (1 - b^t) turns the sums of these t steps into averages, so that
+        the first real update is scaled as it would have been without the stop."""
+        rates = [group["lr"] for group in self.optimizer.param_groups]
+        for group in self.optimizer.param_groups:
+            group["lr"] = 0.0
+        done = 0
+        while done < self.args.moment_updates and not self.stop_requested():  # minutes with the defaults
+            self.gradient_step(replay)
+            done += 1
+        for group, rate in zip(self.optimizer.param_groups, rates):
+            group["lr"] = rate
+        self.moments_missing = False
+        print(f"Adam's moments re-estimated from {done} batches at learning rate 0 (the checkpoint keeps none)",
+              file=sys.stderr, flush=True)
+
+    def gradient_step(self, replay):
+        """The loss of one replayed batch, and one step of Adam on it."""
         batch = replay.sample(self.args.batch_size)
         to = lambda a: torch.from_numpy(a).to(self.device)
         returns, discounts = to(batch.returns)[:, None], to(batch.discounts)[:, None]
@@ -315,9 +349,6 @@ class Learner:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
         self.optimizer.step()
-        self.updates += 1
-        if self.updates % self.args.target_update == 0:
-            self.target.load_state_dict(self.online.state_dict())
         return loss.item()
 
     def next_actions(self, next_states, next_quantiles):
@@ -359,6 +390,7 @@ def train(args):
     stopping = []
     handlers = {s: signal.signal(s, lambda signum, frame: stopping.append(signum))
                 for s in (signal.SIGINT, signal.SIGTERM)}
+    learner.stop_requested = lambda: bool(stopping)
     try:
         while progress["step"] < args.steps and not stopping and not records.out_of_time():  # (2)
             replay = options.follow_schedules(args, progress, learner, games, replay, rng)
@@ -394,6 +426,7 @@ def start(args, device):
     games; the buffer (7 GB when full) starts empty, and learning waits until it holds `fill`
     transitions, unless --keep-replay on read back the buffer the run's last stop wrote."""
     state = checkpoint.begin(args)  # None for a new run
+    replay_file.check_room(args.out, args.buffer_size, args.keep_replay)  # before hours of filling it
     rng = bot_common.seed_everything(args.seed)
     games = TrainingGames(args.env, args.num_envs, args.screen)
     learner = Learner(games.n_actions, args, device)
@@ -413,6 +446,7 @@ def parse_args(argv=None):
 
 
 def main(argv=None):
+    args = None
     try:
         args = parse_args(argv)
         bot_common.check_env_id(args.env)
@@ -426,8 +460,9 @@ def main(argv=None):
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     except KeyboardInterrupt as stop:
-        step = stop.args[0] if stop.args else "?"
-        bot_common.fail(f"interrupted at step {step}: checkpoint saved in {args.out}; "
+        if args is None or not stop.args or not checkpoint.exists(args.out):  # before the loop began
+            bot_common.fail("interrupted before training began: nothing was saved", code=130)
+        bot_common.fail(f"interrupted at step {stop.args[0]}: checkpoint saved in {args.out}; "
                         f"continue with: python bot_6_train.py --out {args.out} --resume", code=130)
     print(f"best model: {model}")
     print("best evaluation:", json.dumps(atari_model.read_card(model).get("training_eval", {})))

@@ -3,6 +3,7 @@
 import argparse
 import os
 import random
+import re
 import signal
 import sys
 import tempfile
@@ -40,8 +41,9 @@ def seed_env(env, seed):
 
 # --- files ----------------------------------------------------------------------------------
 
-def atomic_write(path, write):
-    """Call write(tmp_path), then rename over `path`: readers never see a half-written file."""
+def atomic_write(path, write, before_replace=None):
+    """Call write(tmp_path), then rename over `path`: readers never see a half-written file.
+    before_replace(): called once the new file is whole, just before it takes the name."""
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
@@ -52,11 +54,20 @@ def atomic_write(path, write):
         write(tmp)
         # mkstemp's 0600 would make shared model files unreadable (and some writers create anew)
         os.chmod(tmp, 0o666 & ~umask)
+        if before_replace is not None:
+            before_replace()
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def why(error):
+    """An exception in a few words, for a one-line error: the OS's reason where there is one."""
+    text = str(getattr(error, "strerror", None) or (str(error).splitlines() or [type(error).__name__])[0])
+    quoted = re.search(r'message: "([^"]+)"', text)  # safetensors wraps the OS's reason in its own words
+    return (quoted.group(1) if quoted else text)[:80]
 
 
 def atomic_write_text(path, text):

@@ -2,6 +2,7 @@ import contextlib
 import importlib
 import io
 import os
+import shutil
 import subprocess
 import sys
 
@@ -48,3 +49,40 @@ def run():
 @pytest.fixture
 def run_here():
     return run_script_in_process
+
+
+# Small training runs: batches of 8 (the defaults' 64 would make updates most of a test's time),
+# short evaluation games, a buffer of 4000 transitions, Adam's moments re-estimated from 10 batches
+# on a resume (the default 1000 would be most of a resume's time)
+TINY = ["--threads", 1, "--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800, "--num-envs", 4,
+        "--batch-size", 8, "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 100, "--log-every", 400,
+        "--epsilon-steps", 2000, "--moment-updates", 10]
+
+
+def tiny(**changes):
+    """TINY with some options changed: tiny(steps=1600) gives --steps 1600."""
+    args = [str(value) for value in TINY]
+    for key, value in changes.items():
+        flag = "--" + key.replace("_", "-")
+        if flag in args:
+            args[args.index(flag) + 1] = str(value)
+        else:
+            args += [flag, str(value)]
+    return args
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """One small QR-DQN run of 1600 steps (learning from step 800, evaluated at 1600), made once
+    for the tests that read it; those that change it work on a copy (tiny_copy)."""
+    out = tmp_path_factory.mktemp("shared") / "run"
+    result = run_script_in_process("bot_6_train.py", "--out", out, *tiny(steps=1600))
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture
+def tiny_copy(tiny_run, tmp_path):
+    copy = tmp_path / "run"
+    shutil.copytree(tiny_run, copy)
+    return copy

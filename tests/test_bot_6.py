@@ -118,18 +118,19 @@ def test_model_files_keep_their_screen(run_here, tmp_path):
     assert not_atari.returncode == 1 and "not an Atari game" in not_atari.stderr.strip().splitlines()[-1]
 
 
-def test_same_seed_same_play(run):
-    first = run("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
-    again = run("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
+def test_same_seed_same_play(run_here):
+    first = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
+    again = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
     assert first == again
 
 
-def test_record_video(run, tmp_path):
+def test_record_video(run_here, tmp_path):
     import cv2
 
     video = tmp_path / "game.mp4"
-    result = run("bot_6_dqn.py", "--episodes", 1, "--max-steps", 60, "--record", video)
+    result = run_here("bot_6_dqn.py", "--episodes", 1, "--max-steps", 60, "--record", video)
     play_lines(result, 1)
+    assert f"video of the first game written to {video}" in result.stderr
     capture = cv2.VideoCapture(str(video))
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 61  # the first frame and one per step
     assert (capture.get(cv2.CAP_PROP_FRAME_WIDTH), capture.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (160, 210)
@@ -191,13 +192,13 @@ def test_bad_options(run_here):
         assert message in result.stderr.strip().splitlines()[-1]
 
 
-def test_save_score_writes_the_card(run, tmp_path):
+def test_save_score_writes_the_card(run_here, tmp_path):
     import shutil
 
     model = tmp_path / "m.safetensors"
     shutil.copy(SHIPPED, model)
     shutil.copy(atari_model.card_path(SHIPPED), atari_model.card_path(str(model)))
-    result = run("bot_6_dqn.py", "--model", model, "--episodes", 2, "--max-steps", 50, "--save-score")
+    result = run_here("bot_6_dqn.py", "--model", model, "--episodes", 2, "--max-steps", 50, "--save-score")
     scores, _ = play_lines(result, 2)
     score = atari_model.read_card(str(model))["score"]
     assert score["games"] == 2 and score["mean"] == pytest.approx(np.mean(scores))
@@ -217,13 +218,13 @@ LEADS = re.compile(r"^  1\. leads (\d+)\. by (-?\d+\.\d) ± (\d+\.\d): -?(?:\d+\
 RANKED = re.compile(r"^ *(\d+)\. +(\d+\.\d) ± +\d+\.\d  \(std \d+\.\d, min \d+, max \d+\)  (\S+)$")
 
 
-def test_compare_ranks_the_candidates(run, tmp_path):
+def test_compare_ranks_the_candidates(run_here, tmp_path):
     """bot_6_compare plays every model on the same games and ranks them by mean score."""
     copy, untrained = tmp_path / "copy.safetensors", tmp_path / "untrained.safetensors"
     atari_model.copy_model(SHIPPED, str(copy))
     torch.manual_seed(0)
     atari_model.save_model(atari_model.QNetwork(6, 50), str(untrained), {"env": "SpaceInvaders-v0"})
-    result = run("bot_6_compare.py", untrained, SHIPPED, copy, "--episodes", 2, "--max-steps", 400,
+    result = run_here("bot_6_compare.py", untrained, SHIPPED, copy, "--episodes", 2, "--max-steps", 400,
                  "--epsilon", 0, "--threads", 1)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
@@ -250,10 +251,10 @@ def test_lead_over_another_network_in_standard_errors():
     assert bot_6_compare.lead({"mean": 9.0, "se": 0.0}, {"mean": 5.0, "se": 0.0})[2] == float("inf")
 
 
-def test_compare_checks_every_file_first(run, tmp_path):
+def test_compare_checks_every_file_first(run_here, tmp_path):
     broken = tmp_path / "broken.safetensors"
     broken.write_bytes(b"not a model")
-    result = run("bot_6_compare.py", SHIPPED, broken, "--episodes", 1, "--threads", 1)
+    result = run_here("bot_6_compare.py", SHIPPED, broken, "--episodes", 1, "--threads", 1)
     assert result.returncode == 1 and result.stdout == ""  # no game played before the error
     assert result.stderr.strip().splitlines() == [result.stderr.strip()] and "broken.safetensors" in result.stderr
     assert "Traceback" not in result.stderr
@@ -269,7 +270,7 @@ def test_first_format_models_still_load(tmp_path):
     assert atari_model.load_model(path).config() == {"n_actions": 6, "n_quantiles": 5}
 
 
-def test_implicit_quantile_network_saves_loads_and_plays(run, tmp_path):
+def test_implicit_quantile_network_saves_loads_and_plays(run_here, tmp_path):
     """IQN: quantiles at any fractions given, Q the mean over K evenly spaced ones; bot_6 plays it from its file."""
     torch.manual_seed(0)
     network = atari_model.ImplicitQuantileNetwork(6, embedding_dim=16, n_act_taus=4, screen="average")
@@ -288,7 +289,7 @@ def test_implicit_quantile_network_saves_loads_and_plays(run, tmp_path):
     assert loaded.config() == {"n_actions": 6, "head": "iqn", "embedding_dim": 16, "n_act_taus": 4}
     assert atari_model.read_card(path)["network"] == loaded.config()
     assert torch.equal(loaded.q_values(frames), network.q_values(frames))
-    play_lines(run("bot_6_dqn.py", "--model", path, "--episodes", 1, "--max-steps", 50), 1)
+    play_lines(run_here("bot_6_dqn.py", "--model", path, "--episodes", 1, "--max-steps", 50), 1)
     fixed = atari_model.QNetwork(6, 4)  # QR-DQN: its fractions are fixed, (2i + 1) / 2N
     assert torch.equal(fixed.fractions(2), torch.tensor([[0.125, 0.375, 0.625, 0.875]] * 2))
 
@@ -318,3 +319,78 @@ def test_impala_torso_for_either_head(head, tmp_path):
     assert "torso" not in nature.config() and len([m for m in nature.modules() if isinstance(m, torch.nn.Conv2d)]) == 3
     with pytest.raises(ValueError, match="unknown torso"):
         atari_model.build_network(dict(config, torso="resnet50"))
+
+
+def test_the_progress_of_the_games_counts_every_frame(tmp_path, capsys):
+    """on_frames reports each step's emulator frames, which add up to what play() returns; the bar
+    shows the games finished, their mean and the frames so far, and the report lines stay on stdout."""
+    import io
+
+    import bot_6_dqn
+
+    network = atari_model.load_model(SHIPPED)
+    counted = []
+    scores, frames = bot_6_dqn.play(network, 3, seed=0, max_steps=60, on_frames=counted.append)
+    assert sum(counted) == frames and len(counted) == 60 and min(counted) > 0
+    shown = io.StringIO()
+    with bot_6_dqn.GamesBar(3, file=shown, delay=0) as bar:
+        again, _ = bot_6_dqn.play(network, 3, seed=0, max_steps=60, on_game_end=bar.game_ended,
+                                  on_frames=bar.update)
+    assert again == scores
+    assert capsys.readouterr().out.splitlines() == ["Reward: %d" % score for score in scores]
+    text = shown.getvalue()
+    assert "3/3 games" in text and f"mean={np.mean(scores):.1f}" in text and bar.frames == frames
+
+
+def test_record_refuses_what_it_could_not_write_before_playing(run_here, tmp_path):
+    for path, message in ((tmp_path, "is a folder"), (tmp_path / "missing" / "game.gif", "does not exist"),
+                          (tmp_path / "game.webm", "needs a path ending in")):
+        if path == tmp_path:
+            path = tmp_path / "folder.gif"
+            path.mkdir()
+        refused = run_here("bot_6_dqn.py", "--episodes", 1, "--max-steps", 5, "--record", path)
+        assert refused.returncode == 2 and message in refused.stderr.strip().splitlines()[-1]
+        assert refused.stdout == ""  # refused before any game
+    assert not (tmp_path / "missing").exists()
+
+
+def test_compare_refuses_a_model_given_twice(run_here):
+    refused = run_here("bot_6_compare.py", SHIPPED, os.path.join(ROOT, "models", ".", "SpaceInvaders-v0.safetensors"))
+    assert refused.returncode == 2 and "is given twice" in refused.stderr.strip().splitlines()[-1]
+
+
+def test_show_values_draws_the_predictions_beside_the_screen(run_here, tmp_path):
+    """--show-values: each video frame is the screen, enlarged, and a panel of the quantiles of
+    every action; the games are those of a plain --record."""
+    import cv2
+
+    import value_panel
+
+    video = tmp_path / "values.mp4"
+    shown = run_here("bot_6_dqn.py", "--episodes", 1, "--max-steps", 20, "--record", video, "--show-values")
+    plain = run_here("bot_6_dqn.py", "--episodes", 1, "--max-steps", 20)
+    assert play_lines(shown, 1)[0] == play_lines(plain, 1)[0]
+    capture = cv2.VideoCapture(str(video))
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 21
+    assert (capture.get(cv2.CAP_PROP_FRAME_WIDTH), capture.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (
+        160 * value_panel.SCALE + value_panel.PANEL_WIDTH, 210 * value_panel.SCALE)
+    refused = run_here("bot_6_dqn.py", "--show-values")
+    assert refused.returncode == 2 and "give --record PATH too" in refused.stderr.strip().splitlines()[-1]
+
+
+def test_the_panel_marks_the_action_taken_and_each_mean():
+    import value_panel
+
+    quantiles = np.stack([np.linspace(-1, 1, 8) + a for a in range(6)])  # action a's mean is a
+    names = ["NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"]
+    screen = np.zeros((210, 160, 3), np.uint8)
+    frame = value_panel.draw(screen, quantiles, 4, names, value_panel.value_range([(quantiles, 4)]))
+    panel = frame[:, 160 * value_panel.SCALE:]
+    assert panel.shape == (210 * value_panel.SCALE, value_panel.PANEL_WIDTH, 3)
+    chosen = np.all(panel == value_panel.CHOSEN, axis=2)
+    rows = np.flatnonzero(chosen.any(axis=1))
+    top, row = value_panel.TOP, (panel.shape[0] - value_panel.TOP - value_panel.BOTTOM) // 6
+    assert rows.min() >= top + 4 * row and rows.max() <= top + 5 * row  # only action 4's row is framed
+    means = [np.flatnonzero(np.all(panel[top + a * row + row // 2] == value_panel.MEAN, axis=1)).mean()
+             for a in range(6)]
+    assert means == sorted(means)  # higher means further right

@@ -16,7 +16,9 @@ import torch
 
 import atari_model
 import bot_6_train
-from conftest import ROOT
+import bot_common
+import conftest
+from conftest import ROOT, TINY
 from test_bot_6 import play_lines
 from training import checkpoint, logs, models, options
 
@@ -30,13 +32,7 @@ def read_checkpoint(out):
     return checkpoint.read(os.path.join(str(out), checkpoint.NAME))
 
 
-# Small runs: batches of 8 (the defaults' 64 would make updates most of a test's time) and short evaluation games.
-TINY = ["--threads", 1, "--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800, "--num-envs", 4,
-        "--batch-size", 8, "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 100, "--log-every", 400,
-        "--epsilon-steps", 2000]
-
-
-def test_train_interrupt_resume_and_play(run, run_here, tmp_path):
+def test_train_interrupt_resume_and_play(run_here, tmp_path):
     out = tmp_path / "run"
     command = [sys.executable, os.path.join(ROOT, "bot_6_train.py"), "--out", str(out), *map(str, TINY)]
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -63,7 +59,7 @@ def test_train_interrupt_resume_and_play(run, run_here, tmp_path):
     assert again.returncode == 1 and "--resume" in again.stderr.strip().splitlines()[-1]
 
     # the resumed run goes on at a lower learning rate and a higher replay ratio, and says so
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--learning-rate", 5e-5,
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--learning-rate", 5e-5,
                   "--train-every", 8)
     assert resumed.returncode == 0, resumed.stderr
     assert f"learning rate 0.0001 -> 5e-05 from step {stopped}" in resumed.stderr
@@ -128,16 +124,16 @@ def test_train_interrupt_resume_and_play(run, run_here, tmp_path):
     assert too_many.returncode == 1 and "holds 2 evaluated networks" in too_many.stderr.strip().splitlines()[-1]
 
 
-def test_training_is_deterministic(run, tmp_path):
+def test_training_is_deterministic(run_here, tmp_path):
     """The same seed gives the same games, losses and weights (timing columns aside). Run with the
     IQN head: besides the games, the exploration and the replay's samples that every head shares,
     its sampled fractions must come from the seeded generator too."""
-    short = ["--threads", 1, "--steps", 1200, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
-             "--batch-size", 8, "--eval-every", 1200, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
+    short = ["--threads", 1, "--steps", 800, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
+             "--batch-size", 8, "--eval-every", 800, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
              "--epsilon-steps", 800, "--seed", 3, "--head", "iqn"]
     runs = []
     for name in ("a", "b"):
-        result = run("bot_6_train.py", "--out", tmp_path / name, *short)
+        result = run_here("bot_6_train.py", "--out", tmp_path / name, *short)
         assert result.returncode == 0, result.stderr
         rows = read_rows(tmp_path / name / "train_log.csv")
         runs.append(([{k: v for k, v in r.items() if k not in ("hours", "steps_per_s")} for r in rows],
@@ -148,21 +144,21 @@ def test_training_is_deterministic(run, tmp_path):
     assert all(torch.equal(state_a["online"][k], state_b["online"][k]) for k in state_a["online"])
 
 
-def test_resume_refills_the_buffer_before_learning(run, run_here, tmp_path):
+def test_resume_refills_the_buffer_before_learning(run_here, tmp_path):
     """--refill: a resumed run stores that many steps before its first update, evaluates the
     network it began with once (its card: the training of that network, not the refill's), and
     is refused without --resume or beyond the buffer."""
     out, tiny = tmp_path / "run", [str(v) for v in TINY]
     tiny[tiny.index("--eval-every") + 1] = "800"
     tiny[tiny.index("--steps") + 1] = "1200"  # ends between evaluations: its last network not evaluated
-    first = run("bot_6_train.py", "--out", out, *tiny)
+    first = run_here("bot_6_train.py", "--out", out, *tiny)
     assert first.returncode == 0, first.stderr
     updates = read_checkpoint(out)["progress"]["updates"]
     shipped = (out / "SpaceInvaders-v0.safetensors").read_bytes()
     assert run_here("bot_6_train.py", "--out", out, "--export").returncode == 0  # learned on after step 800's score
     assert "evaluation" not in atari_model.read_card(str(out / "last.safetensors"))
     # a new --model-name keeps the first start's best apart from the resumed run's
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 1200,
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 1200,
                   "--model-name", "later", "--eval-every", 400)
     assert resumed.returncode == 0, resumed.stderr
     assert resumed.stdout.startswith(f"best model: {out / 'later.safetensors'}")
@@ -182,7 +178,7 @@ def test_resume_refills_the_buffer_before_learning(run, run_here, tmp_path):
     assert atari_model.read_card(str(out / "later.safetensors"))["trained_steps"] in (1200, 2400, 2800, 3200)
     assert state["options"]["model_name"] == "later"
     # the name stays; --refill 400 is less than --learning-starts, so nothing is learned up to 3600
-    again = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--refill", 400,
+    again = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--refill", 400,
                 "--learning-rate", 2e-5)
     assert again.returncode == 0, again.stderr
     assert again.stdout.startswith(f"best model: {out / 'later.safetensors'}")
@@ -203,19 +199,19 @@ def test_resume_refills_the_buffer_before_learning(run, run_here, tmp_path):
         assert message in refused.stderr.strip().splitlines()[-1]
 
 
-def test_a_kept_replay_buffer_lets_a_resume_learn_at_once(run, tmp_path):
+def test_a_kept_replay_buffer_lets_a_resume_learn_at_once(run_here, tmp_path):
     """--keep-replay on: a stop writes the buffer beside the checkpoint; a resume reads it back
     and learns from its first step; a buffer older than the checkpoint is not used."""
     out, tiny = tmp_path / "run", [str(v) for v in TINY]
     tiny[tiny.index("--steps") + 1] = "1200"
-    first = run("bot_6_train.py", "--out", out, *tiny, "--keep-replay", "on")
+    first = run_here("bot_6_train.py", "--out", out, *tiny, "--keep-replay", "on")
     assert first.returncode == 0, first.stderr
     assert f"replay buffer: 1200 transitions written to {out / 'replay'}" in first.stderr
     manifest = json.loads((out / "replay" / "manifest.json").read_text())
     assert manifest["step"] == 1200 and manifest["size"] == 300 and manifest["pos"] == 300
     assert np.load(out / "replay" / "frames.npy", mmap_mode="r").shape == (4, 300, 84, 84)
     # the option is kept: this resume reads the buffer back and learns at once, though it asks for a refill
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--refill", 1200)
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--refill", 1200)
     assert resumed.returncode == 0, resumed.stderr
     assert "1200 transitions read back" in resumed.stderr and "refilling" not in resumed.stderr
     rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
@@ -225,7 +221,7 @@ def test_a_kept_replay_buffer_lets_a_resume_learn_at_once(run, tmp_path):
     # as if killed after a later checkpoint: the kept buffer is of an older step, so the run refills
     manifest = json.loads((out / "replay" / "manifest.json").read_text())
     (out / "replay" / "manifest.json").write_text(json.dumps(dict(manifest, step=2000)))
-    again = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 800)
+    again = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--refill", 800)
     assert again.returncode == 0, again.stderr
     assert "is of step 2000, the checkpoint of step 2400" in again.stderr
     rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
@@ -238,13 +234,15 @@ def test_resume_keeps_the_run_options():
     state = {"options": options.run_options(saved),
              "progress": {"step": 500, **{k + "_schedule": saved.schedules[k] for k in options.SCHEDULED}}}
     args = bot_6_train.parse_args(["--eval-games", "32", "--learning-rate", "0.5", "--train-every", "4",
-                                   "--batch-size", "7", "--model-name", "best-since"])
+                                   "--batch-size", str(bot_6_train.BATCH_SIZE), "--model-name", "best-since"])
     assert {"eval_games", "learning_rate", "train_every", "model_name", "batch_size"} <= args.explicit
     options.restore(args, state)
     assert (args.eval_games, args.learning_rate, args.train_every) == (32, 0.5, 4)
     assert args.schedules["learning_rate"] == [[0, 0.001], [500, 0.5]]
     assert args.model_name == "best-since"  # the shipped model's file stays as it is
-    assert args.batch_size == bot_6_train.BATCH_SIZE  # a run option: the checkpoint's, whatever is given
+    assert args.batch_size == bot_6_train.BATCH_SIZE  # a run option given with its own value
+    with pytest.raises(bot_common.UserError, match="--batch-size 7 cannot change the run"):
+        options.restore(bot_6_train.parse_args(["--batch-size", "7"]), state)
     args = bot_6_train.parse_args([])  # not given: the checkpoint's value, not the default
     options.restore(args, state)
     assert (args.eval_games, args.learning_rate, args.gamma) == (8, 0.001, 0.9)
@@ -252,20 +250,20 @@ def test_resume_keeps_the_run_options():
     assert args.model_name == bot_6_train.MODEL_NAME
 
 
-def test_impala_torso_trains_resumes_and_plays(run, run_here, tmp_path):
+def test_impala_torso_trains_resumes_and_plays(run_here, tmp_path):
     """--torso impala: the run learns with IMPALA's convolutions, its checkpoint keeps the choice
     (a resume that names none goes on with it) and bot_6 plays its model from the file alone."""
     out = tmp_path / "run"
     tiny = ["--threads", 1, "--steps", 800, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
             "--batch-size", 8, "--eval-every", 800, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
-            "--epsilon-steps", 400, "--head", "iqn", "--torso", "impala"]
-    result = run("bot_6_train.py", "--out", out, *tiny)
+            "--epsilon-steps", 400, "--head", "iqn", "--torso", "impala", "--moment-updates", 10]
+    result = run_here("bot_6_train.py", "--out", out, *tiny)
     assert result.returncode == 0, result.stderr
     state = read_checkpoint(out)
     assert state["options"]["torso"] == "impala" and state["progress"]["updates"] > 0
     assert state["online"]["torso.0.weight"].shape == (16, 4, 3, 3)
     assert state["online"]["tau_embedding.weight"].shape == (3872, 64)
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 1200, "--threads", 1)
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 1200, "--threads", 1)
     assert resumed.returncode == 0, resumed.stderr
     resumed_state = read_checkpoint(out)
     assert resumed_state["progress"]["step"] == 1200 and resumed_state["options"]["torso"] == "impala"
@@ -274,20 +272,21 @@ def test_impala_torso_trains_resumes_and_plays(run, run_here, tmp_path):
     play_lines(run_here("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 50), 1)
 
 
-def test_games_that_end_between_a_log_row_and_a_stop_reach_the_next_row(run, tmp_path):
+def test_games_that_end_between_a_log_row_and_a_stop_reach_the_next_row(run_here, tmp_path):
     """A stop between two log rows loses no game's score: the checkpoint keeps the scores of
     the games that ended since the last row, and the resumed run's first row reports them."""
-    out, tiny = tmp_path / "run", [str(v) for v in TINY]
-    tiny[tiny.index("--steps") + 1] = "3600"
-    tiny[tiny.index("--log-every") + 1] = "4000"  # no row before the stop: every game so far is pending
-    first = run("bot_6_train.py", "--out", out, *tiny)
+    out = tmp_path / "run"
+    # random play throughout, no learning, no evaluation (what is tested needs none of them), and no
+    # row before the stop: every game so far is pending
+    tiny = conftest.tiny(steps=3600, log_every=4000, learning_starts=4000, epsilon_steps=100000, eval_every=100000)
+    first = run_here("bot_6_train.py", "--out", out, *tiny)
     assert first.returncode == 0, first.stderr
     assert read_rows(out / "train_log.csv") == []
     progress = read_checkpoint(out)["progress"]
     pending = progress["window_scores"]
     # 900 steps of each of 4 games: random play ends a game of Space Invaders in 390-1090 steps
     assert progress["games"] >= 1 and len(pending) == progress["games"]
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 4000)
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 4000)
     assert resumed.returncode == 0, resumed.stderr
     [row] = read_rows(out / "train_log.csv")
     assert int(row["step"]) == 4000 and int(row["games"]) >= progress["games"]
@@ -327,8 +326,8 @@ def test_old_log_rows_get_the_scheduled_values(tmp_path):
     assert options.scheduled_value([[0, 1e-4], [200, 2e-5], [500, 1e-5]], 501) == 1e-5
 
 
-def test_resume_without_checkpoint(run, run_here, tmp_path):
-    result = run("bot_6_train.py", "--out", tmp_path, "--resume")
+def test_resume_without_checkpoint(run_here, tmp_path):
+    result = run_here("bot_6_train.py", "--out", tmp_path, "--resume")
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert "no checkpoint" in result.stderr.strip().splitlines()[-1]
     for name, junk in ((checkpoint.LEGACY_NAME, b"\x80\x04garbage"), (checkpoint.NAME, b"not safetensors")):
@@ -403,16 +402,16 @@ def test_double_q_lets_the_online_network_pick_the_next_action():
         assert torch.equal(learner.next_actions(next_states, next_out), by_online)
 
 
-def test_train_iqn_resume_with_new_options_and_play(run, run_here, tmp_path):
+def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
     """--head iqn trains an implicit quantile network; the head is a run option, kept on --resume,
     while the screen, the replay and the choice of the next action may change."""
     out = tmp_path / "iqn"
     short = [*map(str, TINY)]
     short[short.index("--steps") + 1] = "1600"
-    first = run("bot_6_train.py", "--out", out, *short, "--head", "iqn", "--n-taus", 4, "--n-target-taus", 6,
+    first = run_here("bot_6_train.py", "--out", out, *short, "--head", "iqn", "--n-taus", 4, "--n-target-taus", 6,
                 "--n-act-taus", 8, "--embedding-dim", 16, "--screen", "last")
     assert first.returncode == 0, first.stderr
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--head", "qr", "--screen", "average",
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--screen", "average",
                   "--replay", "prioritized", "--double-q", "on")
     assert resumed.returncode == 0, resumed.stderr
     assert "screen last -> average from step 1600" in resumed.stderr
@@ -439,11 +438,12 @@ def test_train_iqn_resume_with_new_options_and_play(run, run_here, tmp_path):
 
 
 RECIPE_TINY = {"steps": 2400, "buffer_size": 4000, "learning_starts": 400, "num_envs": 4, "batch_size": 8,
+               "moment_updates": 10,
                "eval_every": 1200, "eval_games": 1, "eval_max_steps": 100, "log_every": 400, "epsilon_steps": 1600,
                "screen": "last"}
 
 
-def test_recipe_fixes_a_whole_run_and_its_schedules(run, run_here, tmp_path):
+def test_recipe_fixes_a_whole_run_and_its_schedules(run_here, tmp_path):
     """A recipe's schedules change the options during the run, at their steps, with no hand on it."""
     recipe = tmp_path / "recipe.json"
     schedules = {"learning_rate": [[0, 1e-4], [800, 5e-5]], "train_every": [[0, 16], [1200, 8]],
@@ -451,7 +451,7 @@ def test_recipe_fixes_a_whole_run_and_its_schedules(run, run_here, tmp_path):
                  "double_q": [[0, "off"], [1600, "on"]]}
     recipe.write_text(json.dumps({"about": "a test", "options": {**RECIPE_TINY, **schedules, "refill": 1200}}))
     out = tmp_path / "run"
-    result = run("bot_6_train.py", "--recipe", recipe, "--out", out, "--threads", 1)
+    result = run_here("bot_6_train.py", "--recipe", recipe, "--out", out, "--threads", 1)
     assert result.returncode == 0, result.stderr
     for message in ("learning rate 0.0001 -> 5e-05 from step 800 (scheduled)",
                     "steps per update 16 -> 8 from step 1200 (scheduled)",
@@ -477,7 +477,7 @@ def test_recipe_fixes_a_whole_run_and_its_schedules(run, run_here, tmp_path):
     again = run_here("bot_6_train.py", "--out", out, "--resume", "--recipe", recipe)
     assert again.returncode == 1 and "--recipe starts a new run" in again.stderr.strip().splitlines()[-1]
     # the recipe's refill: not for the new run (it learned from step 400 on), for each resume
-    resumed = run("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--threads", 1)
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--threads", 1)
     assert resumed.returncode == 0, resumed.stderr
     rows = {int(r["step"]): r for r in read_rows(out / "train_log.csv")}
     assert [s for s in rows if s > 2400 and not rows[s]["loss"]] == [2800, 3200] and rows[3600]["loss"]
@@ -505,7 +505,15 @@ def test_every_committed_recipe_reads(path):
     ('{"options": {"head": "c51"}}', "head: 'c51' is not one of"),
     ('{"options": {"learning_rate": [[100, 1e-4]]}}', "the first at step 0"),
     ('{"options": {"train_every": [[0, 16], [500, 8], [400, 4]]}}', "steps rising"),
-    ('{"options": {"n_step": [[0, 3]]}}', "n_step: expected a whole number")])
+    ('{"options": {"n_step": [[0, 3]]}}', "n_step takes one value, not a list"),
+    ('{"options": {"n_step": 2.5}}', "n_step: expected a whole number"),
+    ('{"options": {"learning_rate": [0, 0.0001]}}', "whole-number steps, the first at step 0"),
+    ('{"options": {"learning_rate": [[0, 1e-4], ["a", 5e-5]]}}', "whole-number steps"),
+    ('{"options": {"learning_rate": [[0, 1e-4], [null, 5e-5]]}}', "whole-number steps"),
+    ('{"options": {"learning_rate": [[0, 1e-4], [true, 5e-5]]}}', "whole-number steps"),
+    ('{"options": {"learning_rate": [[0, 1e-4], [1000.5, 5e-5]]}}', "whole-number steps"),
+    ('{"options": {"env": [[0, "SpaceInvaders-v0"]]}}', "env takes one value, not a list"),
+    ('{"options": {"model_name": 5}}', "model_name: expected a name in quotes, not 5")])
 def test_bad_recipes_are_one_line_errors(run_here, tmp_path, content, message):
     recipe = tmp_path / "recipe.json"
     if content is not None:
@@ -517,26 +525,19 @@ def test_bad_recipes_are_one_line_errors(run_here, tmp_path, content, message):
     assert not (tmp_path / "run").exists()
 
 
-def test_checkpoint_is_small_and_an_earlier_format_still_resumes(run, tmp_path):
-    """The checkpoint keeps the online network and Adam's moments in bf16, no target network: about
-    half the size of both networks and float32 moments. A checkpoint.pt of the earlier format resumes
-    as it was written (its target network and moments included) and is then replaced."""
-    out = tmp_path / "run"
-    short = [*map(str, TINY)]
-    short[short.index("--steps") + 1] = "1600"
-    assert run("bot_6_train.py", "--out", out, *short).returncode == 0
-    network = atari_model.QNetwork(6, bot_6_train.N_QUANTILES)
-    full = 4 * 4 * atari_model.parameter_count(network)  # two networks and two moments, float32
-    size = (out / checkpoint.NAME).stat().st_size
-    assert 0.5 * full < size < 0.52 * full
+def test_an_earlier_format_still_resumes(run_here, tiny_run, tmp_path):
+    """A checkpoint.pt of the first format resumes as it was written (its target network and
+    float32 moments included) and is then replaced by a checkpoint.safetensors."""
+    out = tiny_run
     state = read_checkpoint(out)
-    assert state["target"] is None and set(state["adam"]) == {name for name, _ in network.named_parameters()}
     # the same run, written as an earlier version wrote it
     args = bot_6_train.parse_args([])
     options.restore(args, state, renew=False)
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     checkpoint.restore_learner(learner, state)
+    learner.moments_missing = False
+    learner.learn(OneBatch(returns=[1.0, -1.0, 0.5, 0.0], discounts=[0.0, 0.0, 0.5, 0.25]))  # moments to keep
     with torch.no_grad():
         for p in learner.target.parameters():
             p.add_(0.01)  # a target network apart from the online one, as a checkpoint.pt could hold
@@ -552,17 +553,17 @@ def test_checkpoint_is_small_and_an_earlier_format_still_resumes(run, tmp_path):
     loaded = checkpoint.load(str(older))
     assert all(torch.equal(loaded["target"][k], legacy["target"][k]) for k in legacy["target"])
     assert torch.equal(loaded["adam"]["head.weight"]["exp_avg_sq"], legacy["optimizer"]["state"][8]["exp_avg_sq"])
-    resumed = run("bot_6_train.py", "--out", older, "--resume", "--steps", 2800)
+    resumed = run_here("bot_6_train.py", "--out", older, "--resume", "--steps", 2800)
     assert resumed.returncode == 0, resumed.stderr
     assert not (older / checkpoint.LEGACY_NAME).exists() and read_checkpoint(older)["progress"]["step"] == 2800
     assert read_checkpoint(older)["progress"]["updates"] > state["progress"]["updates"]
 
 
-def test_hours_stop_a_run_that_resumes_for_more(run, run_here, tmp_path):
+def test_hours_stop_a_run_that_resumes_for_more(run_here, tmp_path):
     out = tmp_path / "run"
     short = [*map(str, TINY)]
     short[short.index("--steps") + 1] = "100000"
-    result = run("bot_6_train.py", "--out", out, *short, "--hours", 0.002)  # 7.2 seconds
+    result = run_here("bot_6_train.py", "--out", out, *short, "--hours", 0.002)  # 7.2 seconds
     assert result.returncode == 0, result.stderr
     assert "the run has trained its 0.002 hours (--hours)" in result.stderr
     state = read_checkpoint(out)

@@ -202,3 +202,56 @@ def test_kept_buffer_messages(tmp_path, capsys):
     (tmp_path / "blocked").write_text("a file where the folder would go")
     assert replay_file.save(str(tmp_path / "blocked"), replay, {"step": 10, "updates": 1}) == 0
     assert "could not be written" in capsys.readouterr().err
+
+
+def test_a_kept_buffer_damaged_inside_its_data_or_manifest_is_refilled(tmp_path, capsys):
+    """Each field's checksum is kept in the manifest: bytes changed inside a file's data (its
+    header intact) are found, and so is a manifest field of the wrong type; either way the
+    resume refills and says why."""
+    import json
+
+    from training import replay_file
+
+    replay, _ = collect(capacity=50, steps=80)
+    progress = {"step": 10, "updates": 1}
+    replay_file.save(str(tmp_path), replay, progress)
+    fresh = lambda: ReplayBuffer(2, 100, 3, 0.9, np.random.default_rng(0))
+    frames = tmp_path / replay_file.FOLDER / "frames.npy"
+    data = bytearray(frames.read_bytes())
+    data[-5000:-4000] = bytes(np.random.default_rng(1).integers(0, 256, 1000, dtype=np.uint8))
+    frames.write_bytes(bytes(data))
+    buffer = fresh()
+    assert replay_file.load(str(tmp_path), buffer, progress) == 0 and buffer.size == 0 and not buffer.frames.any()
+    assert "frames.npy does not match its checksum): refilling" in capsys.readouterr().err
+
+    replay_file.save(str(tmp_path), replay, progress)
+    manifest_path = tmp_path / replay_file.FOLDER / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    assert set(manifest["sha256"]) == set(replay_file.FIELDS)
+    for damage in ({"pos": "12"}, {"size": 3.5}, {"sha256": None}, {"capacity": None}):
+        manifest_path.write_text(json.dumps(dict(manifest, **damage)))
+        assert replay_file.load(str(tmp_path), fresh(), progress) == 0
+        assert "has a damaged manifest: refilling" in capsys.readouterr().err
+    # a buffer kept by the version before checksums is still read back
+    manifest_path.write_text(json.dumps({k: v for k, v in manifest.items() if k != "sha256"}
+                                        | {"format": replay_file.WITHOUT_CHECKSUMS}))
+    assert replay_file.load(str(tmp_path), fresh(), progress) == 100
+
+
+def test_a_buffer_that_memory_or_the_disk_cannot_hold_is_refused_at_the_start(tmp_path, monkeypatch):
+    from training import replay_file
+
+    replay_file.check_room(str(tmp_path), 4000, "on")  # 28 MB: fits
+    monkeypatch.setattr(replay_file, "available_memory", lambda: 8 * 2**30)  # a laptop with 8 GB
+    with pytest.raises(Exception) as refused:
+        replay_file.check_room(str(tmp_path), 1_000_000, "off")
+    message = str(refused.value)
+    assert "--buffer-size 1000000: the replay buffer needs 6.6 GiB" in message
+    fits = int(message.split("use --buffer-size ")[1].split()[0])
+    assert 800_000 < fits < 1_000_000 and fits % 10_000 == 0
+    replay_file.check_room(str(tmp_path), fits, "off")  # what it names is accepted
+    monkeypatch.setattr(replay_file, "available_memory", lambda: 64 * 2**30)
+    monkeypatch.setattr(replay_file.shutil, "disk_usage", lambda path: type("Usage", (), {"free": 10**9})())
+    with pytest.raises(Exception, match="--keep-replay on: the kept buffer needs 7.1 GB on the disk"):
+        replay_file.check_room(str(tmp_path), 1_000_000, "on")
+    replay_file.check_room(str(tmp_path), 1_000_000, "off")

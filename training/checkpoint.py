@@ -1,19 +1,29 @@
 """Saving a training run and resuming it: one safetensors file, small enough to commit.
 
-The file holds the online network (float32), Adam's two moments in bfloat16 (they only scale
-the steps, and bf16 keeps 3 significant digits: half the size) and torch's generator state as
-tensors; the options, the progress counters and the other generators' states as JSON in its
-metadata. The target network is not stored: a resumed run starts it as a copy of the online
-network, as every TARGET_UPDATE updates do anyway. Nothing in it is unpickled.
+The file holds the online network (float32) and torch's generator state as tensors, with a
+SHA-256 checksum of each; the options, the progress counters and the other generators' states as
+JSON in its metadata. Two things are left out because a resume rebuilds them:
 
-Checkpoints of earlier versions (`checkpoint.pt`, written by torch.save) are read with torch's
-weights-only loader, which builds tensors and plain containers and nothing else; the next
-checkpoint is written in the new format.
+* the target network: a resumed run starts it as a copy of the online network, as every
+  TARGET_UPDATE updates do anyway;
+* Adam's two moments (as large as the network): a resume re-estimates them from --moment-updates
+  replayed batches at learning rate 0 before its first real update (bot_6_train.Learner). With
+  beta2 = 0.999 the moments forget in about 1000 updates, so those batches give them back
+  (models/TRAINING.md, section 6, measures the resume against one from the moments kept).
+
+Each save keeps the checkpoint it replaces as checkpoint.previous.safetensors (the disk's, not
+git's), so that a damaged file is never the only copy; a network with non-finite weights is never
+saved. Nothing in it is unpickled. Checkpoints of earlier versions are read too: those of v2 (with
+Adam's moments in bf16, as the IQN run's was) resume with their moments; a `checkpoint.pt` of v1,
+written by torch.save, is read with torch's weights-only loader, which builds tensors and plain
+containers and nothing else. The next checkpoint is written in the new format.
 """
 
+import hashlib
 import json
 import os
 import random
+import shutil
 import warnings
 
 import torch
@@ -21,8 +31,10 @@ import torch
 import bot_common
 from training import options
 
-FORMAT = "bot_6_train-checkpoint-v2"
+FORMAT = "bot_6_train-checkpoint-v3"
+WITH_MOMENTS = "bot_6_train-checkpoint-v2"  # the format before: Adam's moments in bf16, no checksums
 NAME = "checkpoint.safetensors"
+PREVIOUS_NAME = "checkpoint.previous.safetensors"  # the one a save replaced
 LEGACY_NAME = "checkpoint.pt"
 MOMENTS = ("exp_avg", "exp_avg_sq")
 TRAINED_KEYS = ("step", "frames", "hours")  # progress["trained"]: how far the online network has learned
@@ -39,30 +51,62 @@ def exists(out):
 
 
 def save(out, args, progress, learner, rng):
-    """Write the run's state to OUT/checkpoint.safetensors atomically (an earlier-format file is then removed)."""
+    """Write the run's state to OUT/checkpoint.safetensors atomically, the file it replaces kept
+    as OUT/checkpoint.previous.safetensors (an earlier-format file is then removed). Refuses a
+    network with non-finite weights: the checkpoints on the disk stay as they were."""
     from safetensors.torch import save_file
 
     tensors = {f"online.{k}": v.detach().cpu().contiguous() for k, v in learner.online.state_dict().items()}
-    parameters = [name for name, _ in learner.online.named_parameters()]  # Adam's state is indexed so
-    for index, state in learner.optimizer.state_dict()["state"].items():
-        for moment in MOMENTS:
-            tensors[f"adam.{moment}.{parameters[index]}"] = state[moment].detach().cpu().to(torch.bfloat16).contiguous()
-        tensors[f"adam.step.{parameters[index]}"] = state["step"].detach().cpu().reshape(1).float()
+    broken = [k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if broken:
+        raise bot_common.UserError(
+            f"at step {progress['step']} the network has non-finite weights ({broken[0][len('online.'):]}): "
+            f"not saved; {path_in(out)} is the last good checkpoint (try a lower --learning-rate)")
     tensors["rng.torch"] = torch.get_rng_state()
     # the schedules are kept with the progress, as in the checkpoints before recipes
     progress = dict(progress, **{key + "_schedule": args.schedules[key] for key in options.SCHEDULED})
     metadata = {"format": FORMAT, "options": json.dumps(options.run_options(args)), "progress": json.dumps(progress),
-                "rng_numpy": json.dumps(rng.bit_generator.state), "rng_python": json.dumps(random.getstate())}
+                "rng_numpy": json.dumps(rng.bit_generator.state), "rng_python": json.dumps(random.getstate()),
+                "sha256": json.dumps({key: checksum(tensor) for key, tensor in tensors.items()})}
     path = os.path.join(out, NAME)
-    bot_common.atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata))
+    try:
+        bot_common.atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=metadata),
+                                before_replace=lambda: keep_previous(out))
+    except Exception as error:  # a full or read-only disk: OSError, or safetensors' own error
+        raise bot_common.UserError(f"the checkpoint of step {progress['step']} could not be written to {path} "
+                                   f"({bot_common.why(error)}); free space there and resume: the checkpoint "
+                                   "before it is kept") from None
     legacy = os.path.join(out, LEGACY_NAME)
     if os.path.exists(legacy):
         os.remove(legacy)
 
 
+def checksum(tensor):
+    """SHA-256 of a tensor's bytes, whatever its dtype."""
+    return hashlib.sha256(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy()).hexdigest()
+
+
+def keep_previous(out):
+    """Keep the checkpoint about to be replaced as OUT/checkpoint.previous.safetensors: a hard
+    link (no copy of the bytes) where the file system has them; the checkpoint stays in place."""
+    current, previous = os.path.join(out, NAME), os.path.join(out, PREVIOUS_NAME)
+    if not os.path.exists(current):
+        return
+
+    def link(tmp):
+        os.remove(tmp)
+        try:
+            os.link(current, tmp)
+        except OSError:
+            shutil.copyfile(current, tmp)
+
+    bot_common.atomic_write(previous, link)
+
+
 def load(out):
     """The state of the run in `out`: {options, progress, online, target (None: copy the online),
-    adam: {parameter name: {step, exp_avg, exp_avg_sq}}, rng_numpy, rng_python, rng_torch}.
+    adam: {parameter name: {step, exp_avg, exp_avg_sq}} ({} where the file keeps no moments),
+    rng_numpy, rng_python, rng_torch}.
     Raises UserError for a missing or unreadable file."""
     path = path_in(out)
     if not os.path.isfile(path):
@@ -72,7 +116,7 @@ def load(out):
     except Exception as error:  # safetensors and torch raise many kinds for a damaged file
         why = str(error).splitlines()[0][:80] if str(error) else type(error).__name__
         raise bot_common.UserError(f"--resume: {path} is not a readable checkpoint ({why}); "
-                                   "start a new run in another --out") from None
+                                   f"{fallback(out)}") from None
     for key, value in options.OLD_CHECKPOINT_OPTIONS.items():
         state["options"].setdefault(key, value)
     # checkpoints older than an option's schedule ran at one value of it throughout
@@ -81,14 +125,32 @@ def load(out):
     return state
 
 
+def fallback(out):
+    """What to do about a checkpoint that cannot be read: the previous one, where it can."""
+    previous = os.path.join(out, PREVIOUS_NAME)
+    try:
+        step = read(previous)["progress"]["step"]
+    except Exception:  # missing or damaged too
+        return "start a new run in another --out"
+    return f"the one before it, of step {step}, is {previous}: copy it over {os.path.join(out, NAME)} to resume from there"
+
+
 def read(path):
+    """A checkpoint.safetensors: checked against its checksums (v3) before anything is used."""
     from safetensors import safe_open
 
     with safe_open(path, framework="pt", device="cpu") as f:
         metadata = f.metadata() or {}
-        if metadata.get("format") != FORMAT:
+        if metadata.get("format") not in (FORMAT, WITH_MOMENTS):
             raise ValueError("not a checkpoint of bot_6_train.py")
         tensors = {key: f.get_tensor(key) for key in f.keys()}
+    if metadata["format"] == FORMAT:
+        sums = json.loads(metadata["sha256"])
+        if not isinstance(sums, dict) or set(sums) != set(tensors):
+            raise ValueError("its list of checksums does not name its tensors")
+        damaged = next((key for key, tensor in tensors.items() if checksum(tensor) != sums[key]), None)
+        if damaged:
+            raise ValueError(f"tensor {damaged} does not match its checksum: the file is damaged")
     adam = {}
     for key, tensor in tensors.items():
         if key.startswith("adam."):
@@ -117,7 +179,8 @@ def read_legacy(path):
 
 
 def restore_learner(learner, state):
-    """Load the networks and Adam's moments of `state` into `learner` (its learning rate stays the learner's)."""
+    """Load the networks and Adam's moments of `state` into `learner` (its learning rate stays the
+    learner's); where the file keeps no moments, the learner re-estimates them before it learns."""
     learner.online.load_state_dict(state["online"])
     learner.target.load_state_dict(state["target"] if state["target"] is not None else state["online"])
     parameters = [name for name, _ in learner.online.named_parameters()]
@@ -126,6 +189,7 @@ def restore_learner(learner, state):
                                 if name in state["adam"]}
     learner.optimizer.load_state_dict(optimizer_state)
     learner.updates = state["progress"]["updates"]
+    learner.moments_missing = learner.updates > 0 and not state["adam"]
 
 
 def begin(args):
@@ -134,6 +198,7 @@ def begin(args):
     if "refill" in args.explicit and not args.resume:  # a recipe's refill is for the run's resumes
         raise bot_common.UserError("--refill is for --resume: a new run stores --learning-starts steps "
                                    "before learning")
+    check_out(args.out)
     state = None
     if args.resume:
         state = load(args.out)
@@ -145,6 +210,19 @@ def begin(args):
         raise bot_common.UserError(f"--refill {args.refill}: the run's replay buffer holds {args.buffer_size} "
                                    "transitions; ask for that many or fewer")
     return state
+
+
+def check_out(out):
+    """--out must be a folder this process can write in (made if missing), before any long work."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise bot_common.UserError(f"--out {out} is a file, not a folder: pick another --out")
+    try:
+        os.makedirs(out, exist_ok=True)
+        bot_common.atomic_write_text(os.path.join(out, ".write-test"), "")
+        os.remove(os.path.join(out, ".write-test"))
+    except OSError as error:
+        raise bot_common.UserError(f"--out {out}: cannot write there ({bot_common.why(error)}); "
+                                   "pick another --out") from None
 
 
 def restore(state, learner, rng, args):

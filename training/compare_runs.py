@@ -11,7 +11,6 @@ a point shows "-".
 """
 
 import argparse
-import csv
 import os
 
 import numpy as np
@@ -25,9 +24,8 @@ def read_run(folder):
     path = logs.train_log(folder)
     if not os.path.exists(path):
         raise bot_common.UserError(f"{folder} holds no {os.path.basename(path)}: not a training run's folder")
+    rows = logs.read_rows(path)
     try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
         games = np.diff([0] + [int(r["games"]) for r in rows])
         scored = [(float(r["frames"]), float(r["hours"]), n, float(r["score_mean"]))
                   for r, n in zip(rows, games) if r["score_mean"] != "" and n > 0]

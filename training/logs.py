@@ -35,10 +35,7 @@ def start_logs(out, step, schedules):
 
     Rows written before a scheduled option's column existed get the value of its schedule."""
     for path, fields in ((train_log(out), TRAIN_FIELDS), (eval_log(out), EVAL_FIELDS)):
-        rows = []
-        if os.path.exists(path):
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+        rows = [r for r in read_rows(path) if int(r["step"]) <= step] if os.path.exists(path) else []
         for key in options.SCHEDULED:
             if key in fields:
                 for r in rows:
@@ -51,6 +48,23 @@ def start_logs(out, step, schedules):
                 writer.writerows(rows)
 
         bot_common.atomic_write(path, write)
+
+
+def read_rows(path):
+    """The rows of a log, each with a whole-number step; UserError naming the first row that is not
+    one (the file is left as it is, to be mended by hand)."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        raise bot_common.UserError(f"{path} cannot be read as a log ({error!s:.60})") from None
+    for number, row in enumerate(rows, 2):  # line 1 is the header
+        try:
+            int(row["step"])
+        except (KeyError, TypeError, ValueError):
+            raise bot_common.UserError(f"{path}, line {number}: not a log row of bot_6_train.py; mend or delete "
+                                       "that line, then resume") from None
+    return rows
 
 
 def append(path, fields, row):

@@ -26,12 +26,12 @@ RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size",
                "n_step", "head", "torso", "n_quantiles", "n_taus", "n_target_taus", "n_act_taus", "embedding_dim",
                "target_update", "double_q", "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm",
                "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "steps", "hours",
-               "refill", "keep_replay")
+               "refill", "keep_replay", "moment_updates")
 # Options that only decide how long the run goes and what is logged, measured and written: a
 # value given on the command line with --resume replaces the checkpoint's. A new --model-name
 # keeps a shipped model apart from the run's later best networks.
 ADJUSTABLE = ("steps", "hours", "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "refill",
-              "keep_replay")
+              "keep_replay", "moment_updates")
 # Options that steer learning and follow a schedule; given on the command line with --resume, a
 # value becomes a new point [step, value] of its schedule from the checkpoint's step on (the
 # schedule's later points are dropped). Each key: its name in messages, and how the curve labels it.
@@ -40,6 +40,9 @@ SCHEDULED = {"learning_rate": ("learning rate", lambda value: f"lr {float(value)
              "screen": ("screen", lambda value: f"{value} screen"),
              "replay": ("replay", lambda value: f"{value} replay"),
              "double_q": ("double Q", lambda value: f"double Q {value}")}
+# Options that fix the run for good (its network, its games, its buffer): given on the command line with
+# --resume, a value unlike the checkpoint's is refused, never silently dropped
+FIXED = tuple(key for key in RUN_OPTIONS if key not in ADJUSTABLE and key not in SCHEDULED)
 # Run options newer than the first checkpoints, and the value those checkpoints ran with
 OLD_CHECKPOINT_OPTIONS = {"head": "qr", "torso": "nature", "screen": "last", "replay": "uniform", "double_q": "off"}
 
@@ -101,6 +104,9 @@ def add_learning_options(parser, hp):
         help="on --resume: steps stored in the emptied replay buffer before learning goes on, from the "
              "run's --learning-starts (none given) up to --buffer-size; kept for later resumes, so a "
              "recipe's value serves every resume of its run")
+    add("--moment-updates", type=pos, default=hp.MOMENT_UPDATES,
+        help="on --resume from a checkpoint without Adam's moments: replayed batches at learning rate 0 "
+             "that re-estimate them before learning goes on")
     add("--keep-replay", choices=["off", "on"], default=hp.KEEP_REPLAY,
         help="on: each stop writes the replay buffer to OUT/replay/ (about 7 GB when full: the disk's, not "
              "git's), and --resume reads it back instead of refilling; kept for later resumes")
@@ -171,10 +177,15 @@ def read_recipe(path, parser):
     for key, value in options.items():
         if key not in RUN_OPTIONS:
             refuse(f"{key!r} is not an option a recipe can set")
+        if isinstance(value, list) and key not in SCHEDULED:
+            refuse(f"{key} takes one value, not a list: only {', '.join(SCHEDULED)} follow a schedule")
         points = value if key in SCHEDULED and isinstance(value, list) else [[0, value]]
-        if not points or points[0][0] != 0 or any(len(p) != 2 for p in points) or \
-                [p[0] for p in points] != sorted({p[0] for p in points}):
-            refuse(f"the schedule of {key} needs points [step, value], the first at step 0, steps rising")
+        steps = [p[0] if isinstance(p, list) and len(p) == 2 else None for p in points]
+        # a step is a whole number: JSON's true, 1000.5, "a" and null are none
+        if not points or any(type(step) is not int for step in steps) or steps[0] != 0 or \
+                steps != sorted(set(steps)):
+            refuse(f"the schedule of {key} needs points [step, value], whole-number steps, the first at step 0, "
+                   f"steps rising (as in [[0, 0.0001], [8000000, 2.5e-05]]), not {json.dumps(value)[:60]}")
         for point in points:
             point[1] = checked_value(actions[key], point[1], refuse)
         options[key] = points if key in SCHEDULED and isinstance(value, list) else points[0][1]
@@ -185,6 +196,8 @@ def checked_value(action, value, refuse):
     """A recipe's value for one option, converted and checked by the option's own type and choices."""
     if value is None and action.default is None:
         return None
+    if action.type is None and action.choices is None and not isinstance(value, str):
+        refuse(f"{action.dest}: expected a name in quotes, not {json.dumps(value)}")
     try:
         converted = action.type(str(value)) if action.type else value
     except argparse.ArgumentTypeError as error:
@@ -201,6 +214,12 @@ def restore(args, state, renew=True):
         raise bot_common.UserError("--recipe starts a new run; --resume continues the recipe kept in the checkpoint")
     given_anew = args.explicit & set(ADJUSTABLE + tuple(SCHEDULED)) if renew else set()
     options, progress = state["options"], state["progress"]
+    for key in FIXED if renew else ():
+        if key in args.explicit and key in options and getattr(args, key) != options[key]:
+            flag = "--" + key.replace("_", "-")
+            raise bot_common.UserError(
+                f"--resume: {flag} {getattr(args, key)} cannot change the run in {args.out}, which has {flag} "
+                f"{options[key]} from its start; leave it out, or start a new run in another --out")
     if options.get("head", "qr") not in atari_model.HEADS:
         raise bot_common.UserError(f"--resume: the run's head {options['head']!r} is not one this trainer has "
                                    f"({', '.join(atari_model.HEADS)})")

@@ -7,12 +7,15 @@ steps after each such start. A kept buffer lets learning go on where it stopped.
 about 7 GB (one 84x84 frame and a few bytes per transition), so it is meant for the machine's
 own disk, not for git: OUT/replay/ holds one .npy file per field of bot_6_train.ReplayBuffer,
 numbers only (read with allow_pickle=False), and manifest.json, written last, which says which
-checkpoint the buffer belongs to. A run killed before a stop leaves a buffer older than its
+checkpoint the buffer belongs to and holds a SHA-256 checksum of each field: a field that does
+not match (damaged on the disk) is not used, and the resume refills. A run killed before a stop leaves a buffer older than its
 newest checkpoint; a resume then finds their steps differ and refills as usual.
 """
 
+import hashlib
 import json
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -20,8 +23,66 @@ import numpy as np
 import bot_common
 
 FOLDER = "replay"
-FORMAT = "bot_6_train-replay-v1"
+FORMAT = "bot_6_train-replay-v2"
+WITHOUT_CHECKSUMS = "bot_6_train-replay-v1"  # the format before: read back as it is
 FIELDS = ("frames", "actions", "rewards", "terminal", "first")  # the arrays of ReplayBuffer, [games, slots, ...]
+BYTES_PER_TRANSITION = 84 * 84 + 1 + 4 + 1 + 1  # a frame, the action, the reward and two flags
+HEADROOM = 1.5 * 2**30  # memory the rest of a training process takes: torch, the games, the networks
+COUNTERS = ("step", "updates", "games", "capacity", "pos", "size")  # the manifest's whole numbers
+
+
+def check_room(out, transitions, keep):
+    """Refuse, before any long work, a buffer of `transitions` that this machine's memory (or,
+    with --keep-replay on, the disk of OUT) cannot hold once full: numpy's pages are only taken as
+    the buffer fills, so without this a run would start and be killed hours later."""
+    need = transitions * BYTES_PER_TRANSITION
+    available = available_memory()
+    if available is not None and need + HEADROOM > available:
+        fits = max(int((available - HEADROOM) / BYTES_PER_TRANSITION) // 10_000 * 10_000, 0)
+        raise bot_common.UserError(
+            f"--buffer-size {transitions}: the replay buffer needs {need / 2**30:.1f} GiB of memory once full "
+            f"(and the rest of training {HEADROOM / 2**30:.1f}), and {available / 2**30:.1f} GiB are available: "
+            f"use --buffer-size {fits} or fewer" if fits else "free some memory")
+    if keep == "on":
+        folder = folder_in(out)
+        kept = sum(os.path.getsize(os.path.join(folder, name)) for name in os.listdir(folder)) \
+            if os.path.isdir(folder) else 0  # a stop replaces these files
+        free = shutil.disk_usage(out).free + kept
+        if need > free:
+            raise bot_common.UserError(
+                f"--keep-replay on: the kept buffer needs {need / 1e9:.1f} GB on the disk of {out} once full, "
+                f"and {free / 1e9:.1f} GB are free; free space there, or use --keep-replay off")
+
+
+def available_memory():
+    """Bytes this process can still take: the system's available memory, or less under a cgroup
+    limit (a container's); None where neither can be read."""
+    limits = []
+    try:
+        with open("/proc/meminfo") as f:
+            info = dict(line.split(":", 1) for line in f)
+        limits.append(int(info["MemAvailable"].split()[0]) * 1024)
+    except (OSError, KeyError, ValueError):
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f:
+            limit = f.read().strip()
+        with open("/sys/fs/cgroup/memory.current") as f:
+            used = int(f.read())
+        if limit != "max":
+            limits.append(int(limit) - used)
+    except (OSError, ValueError):
+        pass
+    return min(limits) if limits else None
+
+
+def field_checksum(array):
+    """SHA-256 of a [games, slots, ...] array, a game at a time (each row is contiguous, even as a
+    slice of a buffer that is not yet full), so that nothing is copied."""
+    digest = hashlib.sha256()
+    for row in array:
+        digest.update(memoryview(np.ascontiguousarray(row)).cast("B"))
+    return digest.hexdigest()
 
 
 def folder_in(out):
@@ -53,14 +114,17 @@ def write(out, storage, progress):
     os.makedirs(folder, exist_ok=True)
     if os.path.exists(manifest_path(out)):
         os.remove(manifest_path(out))
+    sums = {}
     for field in FIELDS:
         path = os.path.join(folder, field + ".npy")
         if os.path.exists(path):  # the frames file is GB: never two of it on the disk at once
             os.remove(path)
         array = getattr(storage, field)[:, :storage.size]  # a buffer not yet full fills its slots from 0
         bot_common.atomic_write(path, lambda tmp, array=array: write_array(tmp, array))
+        sums[field] = field_checksum(array)
     manifest = {"format": FORMAT, "step": progress["step"], "updates": progress["updates"],
-                "games": storage.n_envs, "capacity": storage.capacity, "pos": storage.pos, "size": storage.size}
+                "games": storage.n_envs, "capacity": storage.capacity, "pos": storage.pos, "size": storage.size,
+                "sha256": sums}
     bot_common.atomic_write_text(manifest_path(out), json.dumps(manifest))
     return storage.size * storage.n_envs
 
@@ -96,6 +160,9 @@ def load(out, replay, progress):
                 raise ValueError(f"{field}.npy holds {array.dtype} {array.shape}")
         for field, array in arrays.items():
             getattr(replay, field)[:, :size] = array  # read through the map, a part at a time
+            if manifest["format"] == FORMAT and \
+                    field_checksum(getattr(replay, field)[:, :size]) != manifest["sha256"].get(field):
+                raise ValueError(f"{field}.npy does not match its checksum")
     except (OSError, ValueError) as error:
         for field in FIELDS:  # only these slots may have been written: the rest is still untouched zeros
             getattr(replay, field)[:, :size] = 0
@@ -108,8 +175,11 @@ def load(out, replay, progress):
 
 def mismatch(manifest, replay, progress):
     """Why a kept buffer cannot serve this resume, or None."""
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+    if not isinstance(manifest, dict) or manifest.get("format") not in (FORMAT, WITHOUT_CHECKSUMS):
         return "is not one of bot_6_train.py"
+    if any(type(manifest.get(key)) is not int for key in COUNTERS) or \
+            (manifest["format"] == FORMAT and not isinstance(manifest.get("sha256"), dict)):
+        return "has a damaged manifest"
     if (manifest.get("step"), manifest.get("updates")) != (progress["step"], progress["updates"]):
         return (f"is of step {manifest.get('step')}, the checkpoint of step {progress['step']} "
                 "(the run was not stopped cleanly after it)")
