@@ -101,7 +101,7 @@ def save(out, replay, progress):
     try:
         written = write(out, getattr(replay, "storage", replay), progress)  # prioritized replay wraps a ReplayBuffer
     except OSError as error:
-        say(f"the replay buffer could not be written to {folder_in(out)} ({error.strerror or error}); "
+        say(f"the replay buffer could not be written to {folder_in(out)} ({bot_common.why(error)}); "
             "the checkpoint is saved, and the next resume refills")
         return 0
     say(f"replay buffer: {written} transitions written to {folder_in(out)}")
