@@ -374,3 +374,27 @@ def pick_device(name):
     if name == "cuda" and not torch.cuda.is_available():
         raise bot_common.UserError("--device cuda was asked for, but torch sees no CUDA GPU")
     return torch.device(name)
+
+
+def use_bf16(precision, device):
+    """bf16 compute (weights stay float32) where the hardware has it: AMX or AVX512-BF16 CPUs, GPUs.
+    precision: "auto", "bf16" or "fp32" (the --precision of training and play).
+
+    On a 2-core Xeon with AMX it makes a gradient update about 1.5 times faster; on a CPU without
+    bf16 instructions (AVX2 only, as some AMD EPYCs) it would be emulated, slower than float32, so
+    'auto' keeps float32 there.
+    """
+    if precision == "fp32":
+        return False
+    if device.type == "cuda":
+        supported = torch.cuda.is_bf16_supported()
+    else:
+        supported = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    if precision == "bf16" and not supported:
+        raise bot_common.UserError("--precision bf16: this machine has no fast bf16 arithmetic; use auto or fp32")
+    return supported
+
+
+def arithmetic(bf16):
+    """How a network computes, in the words of reports, logs and cards."""
+    return "bf16 autocast" if bf16 else "float32"

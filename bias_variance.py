@@ -152,7 +152,7 @@ def parse_args(argv):
                         help="episodes between exact evaluations (default %(default)s)")
     parser.add_argument("--threshold", type=bot_common.probability, default=THRESHOLD,
                         help="success probability that counts as solved (default %(default)s)")
-    parser.add_argument("--jobs", type=bot_common.positive_int, default=os.cpu_count() or 1,
+    parser.add_argument("--jobs", type=bot_common.positive_int, default=bot_common.cpu_cores(),
                         help="parallel processes (default: the number of cores, %(default)s)")
     parser.add_argument("--out", default=OUT_DIR, help="folder for curves.csv and bias_variance.png")
     args = parser.parse_args(argv)

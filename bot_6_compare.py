@@ -43,14 +43,15 @@ def result_line(result):
 
 
 def compare(paths, episodes, seed, env_id=bot_6_dqn.ENV_ID, epsilon=bot_6_dqn.EVAL_EPSILON, device="cpu",
-            max_steps=None, on_result=None, screen="model"):
+            max_steps=None, on_result=None, screen="model", bf16=False):
     """Play `episodes` games of every model in `paths`, each on the same seeds; return their
     summaries, best mean first. Every file is loaded (and checked) before any game is played.
-    screen: "model" (each network sees the screen it was trained on) or a key of SCREENS."""
+    screen: "model" (each network sees the screen it was trained on) or a key of SCREENS; bf16:
+    the forward passes in bf16 autocast."""
     networks = [bot_6_dqn.show_screen(atari_model.load_model(path, device), screen) for path in paths]
     results = []
     for path, network in zip(paths, networks):
-        scores, _ = bot_6_dqn.play(network, episodes, seed, env_id, epsilon, device, max_steps)
+        scores, _ = bot_6_dqn.play(network, episodes, seed, env_id, epsilon, device, max_steps, bf16=bf16)
         results.append(summarize(path, scores))
         if on_result:
             on_result(results[-1])
@@ -77,7 +78,8 @@ def main(argv=None):
     try:
         device = bot_6_dqn.prepare_play(args)
         ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
-                          on_result=lambda result: print(result_line(result), flush=True), screen=args.screen)
+                          on_result=lambda result: print(result_line(result), flush=True), screen=args.screen,
+                          bf16=args.bf16)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     print(f"Ranking, {args.episodes} games each on seed {args.seed} (mean ± standard error), "

@@ -19,7 +19,7 @@ VIDEO_FPS = 20  # one video frame per agent step (2-4 emulator frames)
 
 
 def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="cpu",
-         max_steps=None, record=None, on_game_end=None, on_frames=None, show_values=False):
+         max_steps=None, record=None, on_game_end=None, on_frames=None, show_values=False, bf16=False):
     """Play `episodes` full games side by side; return (scores in game order, frames played).
 
     Up to MAX_PARALLEL games run at once, one environment each, seeded once with seed + slot;
@@ -28,7 +28,8 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     game 0. on_game_end(game, score, frames) is called as each game ends, on_frames(n) after each step
     with the emulator frames it played in all games. show_values: the video shows beside each
     screen the quantiles the network predicts for each action (value_panel.py). The games show the
-    screen the network was trained on (network.screen).
+    screen the network was trained on (network.screen). bf16: the forward pass in bf16 autocast
+    (the weights stay float32).
     """
     rng = np.random.default_rng(seed)
     envs = [atari_model.make_env(env_id, network.screen, disable_env_checker=True)
@@ -52,8 +53,8 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     active = list(range(len(envs)))
     frames = 0
     while active:
-        with torch.no_grad():
-            quantiles = network.quantiles(torch.from_numpy(stack.frames[active]).to(device))
+        with torch.no_grad(), torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16):
+            quantiles = network.quantiles(torch.from_numpy(stack.frames[active]).to(device)).float()
         actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
         explore = rng.random(len(active)) < epsilon
         actions[explore] = rng.integers(n_actions, size=int(explore.sum()))
@@ -184,9 +185,13 @@ def add_play_options(parser):
                              "(default), the average of the last two emulator frames, or the last one")
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                         help="where the network runs (default auto: cuda when present)")
-    parser.add_argument("--threads", type=bot_common.positive_int, default=os.cpu_count() or 1,
+    parser.add_argument("--threads", type=bot_common.positive_int, default=bot_common.cpu_cores(),
                         help="CPU threads for the network (default: the number of cores, %(default)s); "
                              "use 1 while another program keeps the cores busy")
+    parser.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                        help="arithmetic of the forward pass (default auto: bf16 where the hardware is fast "
+                             "at it and two or more games run side by side; one game alone runs faster in "
+                             "float32)")
 
 
 def show_screen(network, screen):
@@ -197,11 +202,14 @@ def show_screen(network, screen):
 
 
 def prepare_play(args):
-    """Seeding, threads, the device and the environment id of the play options; returns the device.
-    Raises UserError for an unknown environment or a missing GPU."""
+    """Seeding, threads, the device, the arithmetic (args.bf16) and the environment id of the play
+    options; returns the device. Raises UserError for an unknown environment, a missing GPU or
+    --precision bf16 on hardware without it."""
     bot_common.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
     device = atari_model.pick_device(args.device)
+    side_by_side = min(args.episodes, MAX_PARALLEL)
+    args.bf16 = atari_model.use_bf16(args.precision, device) and (args.precision == "bf16" or side_by_side > 1)
     bot_common.check_env_id(args.env)
     return device
 
@@ -244,19 +252,21 @@ def main(argv=None):
         with GamesBar(args.episodes) as bar:
             scores, frames = play(network, args.episodes, args.seed, args.env, args.epsilon, device,
                                   args.max_steps, args.record, on_game_end=bar.game_ended, on_frames=bar.update,
-                                  show_values=args.show_values)
+                                  show_values=args.show_values, bf16=args.bf16)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     seconds = time.perf_counter() - start
     if args.record:
         print(f"video of the first game written to {os.path.abspath(args.record)}", file=sys.stderr)
     bot_common.print_game_rewards(scores)
-    print("Played %d frames in %.1f s: %.0f frames/s" % (frames, seconds, frames / seconds))
+    print("Played %d frames in %.1f s: %.0f frames/s, %s"
+          % (frames, seconds, frames / seconds, atari_model.arithmetic(args.bf16)))
     if args.save_score:
         card = atari_model.read_card(args.model)
         summary = score_summary(scores)
         card["score"] = {"env": args.env, "games": args.episodes, "seed": args.seed, "epsilon": args.epsilon,
-                         **summary, "mean": round(summary["mean"], 2), "std": round(summary["std"], 2)}
+                         "arithmetic": atari_model.arithmetic(args.bf16), **summary,
+                         "mean": round(summary["mean"], 2), "std": round(summary["std"], 2)}
         atari_model.write_card(args.model, card)
     return scores
 

@@ -380,7 +380,7 @@ def train(args):
     --keep-replay on, the replay buffer beside it).
     """
     device = atari_model.pick_device(args.device)
-    args.bf16 = models.use_bf16(args.precision, device)
+    args.bf16 = atari_model.use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
     learner, games, replay, progress, rng, fill = start(args, device)  # (1)
     # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got

@@ -194,6 +194,12 @@ def run_frozen_lake_bot(args, train, **hyperparameters):
 
 # --- command-line options --------------------------------------------------------------------
 
+def cpu_cores():
+    """The cores this process may run on: fewer than the machine's under taskset or a container's
+    cpuset, where a thread per core of the machine would only wait for its turn."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _number(convert, kind, accept, requirement):
     """An argparse type: text -> convert(text), which must satisfy accept(value)."""
 

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import atari_model  # noqa: E402
 import bot_6_train  # noqa: E402
-from training import models  # noqa: E402
 
 def iqn(n):
     return ["--head", "iqn", "--n-taus", str(n), "--n-target-taus", str(n)]
@@ -57,7 +57,7 @@ def main(argv=None):
     stacks = np.zeros((8, 4, 84, 84), np.uint8)
     for name, network in NETWORKS:
         options = bot_6_train.parse_args(["--batch-size", str(args.batch_size), *network])
-        options.bf16 = models.use_bf16(options.precision, torch.device("cpu"))
+        options.bf16 = atari_model.use_bf16(options.precision, torch.device("cpu"))
         learner = bot_6_train.Learner(6, options, torch.device("cpu"))
         update = timed(lambda: learner.learn(replay), args.repeats)
         act = timed(lambda: learner.act(stacks, 0.01, rng), args.repeats)

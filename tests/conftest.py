@@ -12,6 +12,29 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+import bot_common
+
+# pytest.ini runs the tests in one worker process per core (pytest-xdist's -n auto), up to four:
+# past a few, the longest test decides the time, and each worker holds a torch of its own. Each
+# worker keeps to its share of the cores, and so do the scripts it starts (their default --threads
+# is the cores they may use): two workers of two threads each on two cores would spend their time
+# waiting for each other's threads.
+MOST_WORKERS = 4
+threads = bot_common.cpu_cores()
+if "PYTEST_XDIST_WORKER" in os.environ:
+    workers, worker = int(os.environ["PYTEST_XDIST_WORKER_COUNT"]), int(os.environ["PYTEST_XDIST_WORKER"][2:])
+    if hasattr(os, "sched_setaffinity"):  # Linux: this worker's own cores, which its scripts inherit
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, cores[worker % len(cores)::min(workers, len(cores))])
+        threads = bot_common.cpu_cores()
+    else:
+        threads = max(1, threads // workers)
+torch.set_num_threads(threads)
+
+
+def pytest_xdist_auto_num_workers(config):
+    return min(bot_common.cpu_cores(), MOST_WORKERS)
+
 
 def run_script(script, *args, timeout=300, env=None):
     """Run one of the project's scripts as a user would; return the CompletedProcess."""

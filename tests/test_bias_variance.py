@@ -1,37 +1,48 @@
 """bias_variance.py: a tiny run writes the CSV and the PNG, with sane rows, reproducibly."""
 
+import contextlib
 import csv
+import io
+
+import pytest
 
 import bias_variance
 
 
 def run_tiny(out):
-    return bias_variance.main(["--seeds", "2", "--episodes", "300", "--out", str(out), "--jobs", "2"])
+    return bias_variance.main(["--seeds", "2", "--episodes", "300", "--out", str(out)])
 
 
-def test_tiny_run(tmp_path, capsys):
-    rows = run_tiny(tmp_path / "a")
-    table = capsys.readouterr().out
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """One tiny run for the tests that read it: its folder, its rows and the table it printed."""
+    out, table = tmp_path_factory.mktemp("bias_variance") / "a", io.StringIO()
+    with contextlib.redirect_stdout(table):
+        rows = run_tiny(out)
+    return out, rows, table.getvalue()
+
+
+def test_tiny_run(tiny):
+    out, rows, table = tiny
     for name in bias_variance.LEARNERS:
         assert name in table
-    with open(tmp_path / "a" / "curves.csv", newline="") as f:
+    with open(out / "curves.csv", newline="") as f:
         curves = list(csv.DictReader(f))
     assert {r["learner"] for r in curves} == set(bias_variance.LEARNERS)
     assert {r["seed"] for r in curves} == {"0", "1"}
     assert len(curves) == len(bias_variance.LEARNERS) * 2 * (300 // 50)
     assert all(0.0 <= float(r["greedy_success"]) <= 0.7442 for r in curves)
     assert sorted({int(r["episode"]) for r in curves}) == list(range(50, 301, 50))
-    assert (tmp_path / "a" / "bias_variance.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "bias_variance.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     by_name = {r["learner"]: r for r in rows}
     assert by_name["Q-network, 64 hidden"]["parameters"] == 16 * 64 + 64 + 64 * 4 + 4
     for r in rows:
         assert 0.0 <= r["reached"] <= 1.0 and 0.0 <= r["final_mean"] <= 0.7442
 
 
-def test_same_seeds_same_csv(tmp_path):
-    run_tiny(tmp_path / "a")
+def test_same_seeds_same_csv(tiny, tmp_path):
     run_tiny(tmp_path / "b")
-    assert (tmp_path / "a" / "curves.csv").read_text() == (tmp_path / "b" / "curves.csv").read_text()
+    assert (tiny[0] / "curves.csv").read_text() == (tmp_path / "b" / "curves.csv").read_text()
 
 
 def test_parameter_counts_match_the_networks():

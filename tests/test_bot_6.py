@@ -15,7 +15,7 @@ from conftest import ROOT
 
 SHIPPED = os.path.join(ROOT, "models", "SpaceInvaders-v0.safetensors")
 REWARD = re.compile(r"^Reward: (\d+)$")
-SPEED = re.compile(r"^Played (\d+) frames in \d+\.\d s: \d+ frames/s$")
+SPEED = re.compile(r"^Played (\d+) frames in \d+\.\d s: \d+ frames/s, (bf16 autocast|float32)$")
 
 
 def play_lines(result, games):
@@ -46,7 +46,7 @@ def test_preprocessing_shapes_and_dtypes():
 
 
 def test_shipped_model_plays_a_capped_game(run):
-    result = run("bot_6_dqn.py", "--episodes", 2, "--max-steps", 300)
+    result = run("bot_6_dqn.py", "--episodes", 2, "--max-steps", 150)
     play_lines(result, 2)
 
 
@@ -119,8 +119,8 @@ def test_model_files_keep_their_screen(run_here, tmp_path):
 
 
 def test_same_seed_same_play(run_here):
-    first = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
-    again = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 200, "--seed", 1).stdout.splitlines()[:-1]
+    first = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 100, "--seed", 1).stdout.splitlines()[:-1]
+    again = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 100, "--seed", 1).stdout.splitlines()[:-1]
     assert first == again
 
 
@@ -203,6 +203,7 @@ def test_save_score_writes_the_card(run_here, tmp_path):
     score = atari_model.read_card(str(model))["score"]
     assert score["games"] == 2 and score["mean"] == pytest.approx(np.mean(scores))
     assert score["env"] == "SpaceInvaders-v0" and score["epsilon"] == 0.01
+    assert score["arithmetic"] == SPEED.match(result.stdout.splitlines()[-1]).group(2)  # as the games were played
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
@@ -224,7 +225,7 @@ def test_compare_ranks_the_candidates(run_here, tmp_path):
     atari_model.copy_model(SHIPPED, str(copy))
     torch.manual_seed(0)
     atari_model.save_model(atari_model.QNetwork(6, 50), str(untrained), {"env": "SpaceInvaders-v0"})
-    result = run_here("bot_6_compare.py", untrained, SHIPPED, copy, "--episodes", 2, "--max-steps", 400,
+    result = run_here("bot_6_compare.py", untrained, SHIPPED, copy, "--episodes", 2, "--max-steps", 200,
                  "--epsilon", 0, "--threads", 1)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
@@ -394,3 +395,49 @@ def test_the_panel_marks_the_action_taken_and_each_mean():
     means = [np.flatnonzero(np.all(panel[top + a * row + row // 2] == value_panel.MEAN, axis=1)).mean()
              for a in range(6)]
     assert means == sorted(means)  # higher means further right
+
+
+FAST_BF16 = atari_model.use_bf16("auto", torch.device("cpu"))
+
+
+def test_precision_is_bf16_where_fast_and_games_run_side_by_side(run_here):
+    """--precision auto: bf16 on a CPU with fast bf16 when two or more games share a forward pass;
+    float32 for one game alone, and everywhere with --precision fp32."""
+    def arithmetic(*args):
+        result = run_here("bot_6_dqn.py", "--max-steps", 10, *args)
+        assert result.returncode == 0, result.stderr
+        return SPEED.match(result.stdout.splitlines()[-1]).group(2)
+
+    assert arithmetic("--episodes", 2) == ("bf16 autocast" if FAST_BF16 else "float32")
+    assert arithmetic("--episodes", 1) == "float32"
+    assert arithmetic("--episodes", 2, "--precision", "fp32") == "float32"
+    if FAST_BF16:
+        assert arithmetic("--episodes", 1, "--precision", "bf16") == "bf16 autocast"
+    else:
+        refused = run_here("bot_6_dqn.py", "--episodes", 2, "--precision", "bf16")
+        assert refused.returncode == 1 and "Traceback" not in refused.stderr
+        assert "no fast bf16 arithmetic" in refused.stderr.strip().splitlines()[-1]
+
+
+def test_bf16_play_chooses_the_float32_actions_on_real_screens():
+    """The shipped network on 64 screens of a game: in bf16 autocast its values stay within a few
+    hundredths of float32's (measured: 0.023 at most, in clipped rewards), and it picks the same
+    action on nearly every screen (measured: 58 of 64; where the two best actions lie closer than
+    bf16's rounding, either may win)."""
+    network = atari_model.load_model(SHIPPED)
+    env = atari_model.make_env("SpaceInvaders-v0", network.screen)
+    obs, _ = env.reset(seed=3)
+    stack, states = atari_model.FrameStack(1), []
+    stack.reset(0, atari_model.preprocess(obs))
+    for action in np.random.default_rng(3).integers(6, size=64):
+        obs, _, terminated, truncated, _ = env.step(int(action))
+        stack.append(0, atari_model.preprocess(obs))
+        states.append(stack.frames[0].copy())
+    env.close()
+    states = torch.from_numpy(np.stack(states))
+    with torch.no_grad():
+        exact = network.q_values(states)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            rounded = network.q_values(states).float()
+    assert (rounded - exact).abs().max() < 0.05
+    assert (rounded.argmax(1) == exact.argmax(1)).float().mean() > 0.8

@@ -18,7 +18,7 @@ import atari_model
 import bot_6_train
 import bot_common
 import conftest
-from conftest import ROOT, TINY
+from conftest import ROOT
 from test_bot_6 import play_lines
 from training import checkpoint, logs, models, options
 
@@ -33,8 +33,8 @@ def read_checkpoint(out):
 
 
 def test_train_interrupt_resume_and_play(run_here, tmp_path):
-    out = tmp_path / "run"
-    command = [sys.executable, os.path.join(ROOT, "bot_6_train.py"), "--out", str(out), *map(str, TINY)]
+    out, short = tmp_path / "run", conftest.tiny(steps=2400, learning_starts=400, eval_every=1200)
+    command = [sys.executable, os.path.join(ROOT, "bot_6_train.py"), "--out", str(out), *short]
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and process.poll() is None:  # wait until learning has begun
@@ -46,31 +46,31 @@ def test_train_interrupt_resume_and_play(run_here, tmp_path):
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130, stderr
     assert "Traceback" not in stderr
-    arithmetic = "bf16 autocast" if models.use_bf16("auto", atari_model.pick_device("auto")) else "float32"
+    arithmetic = "bf16 autocast" if atari_model.use_bf16("auto", atari_model.pick_device("auto")) else "float32"
     said = [line for line in stderr.splitlines() if line.startswith("training on ")]
     assert len(said) == 1 and "CPU cores" in said[0] and said[0].endswith(f", {arithmetic} (--precision auto)")
     machine = said[0][len("training on "):-len(" (--precision auto)")]
     assert "interrupted at step" in stderr.strip().splitlines()[-1] and "--resume" in stderr
     state = read_checkpoint(out)
     stopped = state["progress"]["step"]
-    assert 800 <= stopped < 3200 and state["progress"]["updates"] > 0
+    assert 400 <= stopped < 2400 and state["progress"]["updates"] > 0
 
-    again = run_here("bot_6_train.py", "--out", out, *TINY)  # a second start without --resume is refused
+    again = run_here("bot_6_train.py", "--out", out, *short)  # a second start without --resume is refused
     assert again.returncode == 1 and "--resume" in again.stderr.strip().splitlines()[-1]
 
     # the resumed run goes on at a lower learning rate and a higher replay ratio, and says so
-    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--learning-rate", 5e-5,
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--learning-rate", 5e-5,
                   "--train-every", 8)
     assert resumed.returncode == 0, resumed.stderr
     assert f"learning rate 0.0001 -> 5e-05 from step {stopped}" in resumed.stderr
     assert f"steps per update 16 -> 8 from step {stopped}" in resumed.stderr
     state = read_checkpoint(out)
-    assert state["progress"]["step"] == 3200 and state["progress"]["starts"] == 2
+    assert state["progress"]["step"] == 2400 and state["progress"]["starts"] == 2
     assert state["progress"]["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
     assert state["options"]["learning_rate"] == 5e-5
     assert state["progress"]["train_every_schedule"] == [[0, 16], [stopped, 8]] and state["options"]["train_every"] == 8
     rows = read_rows(out / "train_log.csv")
-    assert [int(r["step"]) for r in rows] == list(range(400, 3201, 400))  # one continuous log across the resume
+    assert [int(r["step"]) for r in rows] == list(range(400, 2401, 400))  # one continuous log across the resume
     assert [float(r["learning_rate"]) for r in rows] == [1e-4 if int(r["step"]) <= stopped else 5e-5 for r in rows]
     assert [int(r["train_every"]) for r in rows] == [16 if int(r["step"]) <= stopped else 8 for r in rows]
     assert (out / "learning_curve.png").stat().st_size > 0
@@ -87,8 +87,8 @@ def test_train_interrupt_resume_and_play(run_here, tmp_path):
         assert card["learning_rate_schedule"] == [[0, 1e-4]] and card["train_every_schedule"] == [[0, 16]]
         assert card["training_options"]["learning_rate"] == 1e-4 and card["training_options"]["train_every"] == 16
     evaluated = sorted(os.listdir(out / "evaluated"))  # every evaluation's network is kept
-    assert evaluated == ["step-000001600.json", "step-000001600.safetensors",
-                         "step-000003200.json", "step-000003200.safetensors"]
+    assert evaluated == ["step-000001200.json", "step-000001200.safetensors",
+                         "step-000002400.json", "step-000002400.safetensors"]
     assert atari_model.read_card(str(out / "evaluated" / evaluated[1]))["evaluation"]["games"] == 1
     copies = [name for name in evaluated[1::2] if (out / "evaluated" / name).read_bytes() == model.read_bytes()]
     assert len(copies) == 1 and atari_model.read_card(str(out / "evaluated" / copies[0])) == card  # the best is one
@@ -102,9 +102,9 @@ def test_train_interrupt_resume_and_play(run_here, tmp_path):
     assert exported.returncode == 0, exported.stderr
     last = out / "last.safetensors"
     card = atari_model.read_card(str(last))
-    assert card["trained_steps"] == 3200 and card["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
+    assert card["trained_steps"] == 2400 and card["learning_rate_schedule"] == [[0, 1e-4], [stopped, 5e-5]]
     assert card["training_options"]["learning_rate"] == 5e-5
-    # no update came after the evaluation at step 3200: the checkpoint's network is the one it scored
+    # no update came after the evaluation at step 2400: the checkpoint's network is the one it scored
     assert card["evaluation"] == atari_model.read_card(str(out / "evaluated" / evaluated[3]))["evaluation"]
     scored = atari_model.load_model(str(out / "evaluated" / evaluated[3])).state_dict()
     assert all(torch.equal(value, scored[key]) for key, value in atari_model.load_model(str(last)).state_dict().items())
@@ -114,7 +114,7 @@ def test_train_interrupt_resume_and_play(run_here, tmp_path):
     assert averaged.returncode == 0, averaged.stderr
     average = out / "average.safetensors"
     card = atari_model.read_card(str(average))
-    assert card["averaged"]["networks"] == evaluated[1::2] and card["trained_steps"] == 3200
+    assert card["averaged"]["networks"] == evaluated[1::2] and card["trained_steps"] == 2400
     assert "evaluation" not in card
     first, second = (atari_model.load_model(str(out / "evaluated" / name)).state_dict() for name in evaluated[1::2])
     mean = atari_model.load_model(str(average)).state_dict()
@@ -148,9 +148,8 @@ def test_resume_refills_the_buffer_before_learning(run_here, tmp_path):
     """--refill: a resumed run stores that many steps before its first update, evaluates the
     network it began with once (its card: the training of that network, not the refill's), and
     is refused without --resume or beyond the buffer."""
-    out, tiny = tmp_path / "run", [str(v) for v in TINY]
-    tiny[tiny.index("--eval-every") + 1] = "800"
-    tiny[tiny.index("--steps") + 1] = "1200"  # ends between evaluations: its last network not evaluated
+    out = tmp_path / "run"
+    tiny = conftest.tiny(eval_every=800, steps=1200)  # ends between evaluations: its last network not evaluated
     first = run_here("bot_6_train.py", "--out", out, *tiny)
     assert first.returncode == 0, first.stderr
     updates = read_checkpoint(out)["progress"]["updates"]
@@ -202,8 +201,7 @@ def test_resume_refills_the_buffer_before_learning(run_here, tmp_path):
 def test_a_kept_replay_buffer_lets_a_resume_learn_at_once(run_here, tmp_path):
     """--keep-replay on: a stop writes the buffer beside the checkpoint; a resume reads it back
     and learns from its first step; a buffer older than the checkpoint is not used."""
-    out, tiny = tmp_path / "run", [str(v) for v in TINY]
-    tiny[tiny.index("--steps") + 1] = "1200"
+    out, tiny = tmp_path / "run", conftest.tiny(steps=1200)
     first = run_here("bot_6_train.py", "--out", out, *tiny, "--keep-replay", "on")
     assert first.returncode == 0, first.stderr
     assert f"replay buffer: 1200 transitions written to {out / 'replay'}" in first.stderr
@@ -406,8 +404,7 @@ def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
     """--head iqn trains an implicit quantile network; the head is a run option, kept on --resume,
     while the screen, the replay and the choice of the next action may change."""
     out = tmp_path / "iqn"
-    short = [*map(str, TINY)]
-    short[short.index("--steps") + 1] = "1600"
+    short = conftest.tiny(steps=1600)
     first = run_here("bot_6_train.py", "--out", out, *short, "--head", "iqn", "--n-taus", 4, "--n-target-taus", 6,
                 "--n-act-taus", 8, "--embedding-dim", 16, "--screen", "last")
     assert first.returncode == 0, first.stderr
@@ -561,13 +558,12 @@ def test_an_earlier_format_still_resumes(run_here, tiny_run, tmp_path):
 
 def test_hours_stop_a_run_that_resumes_for_more(run_here, tmp_path):
     out = tmp_path / "run"
-    short = [*map(str, TINY)]
-    short[short.index("--steps") + 1] = "100000"
-    result = run_here("bot_6_train.py", "--out", out, *short, "--hours", 0.002)  # 7.2 seconds
+    short = conftest.tiny(steps=100000)
+    result = run_here("bot_6_train.py", "--out", out, *short, "--hours", 0.001)  # 3.6 seconds
     assert result.returncode == 0, result.stderr
-    assert "the run has trained its 0.002 hours (--hours)" in result.stderr
+    assert "the run has trained its 0.001 hours (--hours)" in result.stderr
     state = read_checkpoint(out)
-    assert 0.002 <= state["progress"]["hours"] < 0.004 and 0 < state["progress"]["step"] < 100000
+    assert 0.001 <= state["progress"]["hours"] < 0.002 and 0 < state["progress"]["step"] < 100000
     refused = run_here("bot_6_train.py", "--out", out, "--resume")
     assert refused.returncode == 1 and "ask for more with --hours" in refused.stderr.strip().splitlines()[-1]
 

@@ -4,7 +4,7 @@ import csv
 
 import pytest
 
-from training import compare_runs, logs
+from training import compare_runs, dopamine, logs
 
 
 def write_log(folder, rows):
@@ -56,3 +56,47 @@ def test_a_folder_without_a_log_is_a_one_line_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         compare_runs.main([str(tmp_path)])
     assert "is not a train_log.csv" in capsys.readouterr().err
+
+
+PUBLISHED = """# a comment line, as in Dopamine's table
+torso,agent,iteration,frames_m,mean,min_seed,max_seed,seeds
+impala,IQN,0,1,200.0,150.0,250.0,5
+impala,IQN,1,2,400.0,300.0,500.0,5
+impala,IQN,2,3,800.0,600.0,900.0,5
+nature,IQN,0,1,100.0,90.0,110.0,5
+"""
+
+
+def test_a_run_beside_dopamine_at_equal_frames(tmp_path, capsys):
+    """Each iteration of Dopamine's curve (1M frames) beside the run's games that ended in the same
+    1M frames; only the iterations the run has reached."""
+    published = tmp_path / "dopamine.csv"
+    published.write_text(PUBLISHED)
+    # (0, 1M]: 2 games of 100; (1M, 2M]: 1 game of 100 and 3 of 300, mean 250; the run stops at 2.5M
+    write_log(tmp_path / "run", [(1_000_000, 0.2, 2, 100), (1_500_000, 0.3, 3, 100), (2_000_000, 0.4, 6, 300),
+                                 (2_500_000, 0.5, 7, 900)])
+    dopamine.main([str(tmp_path / "run"), "--published", str(published), "--every", "1",
+                   "--png", str(tmp_path / "beside.png")])
+    out = capsys.readouterr().out
+    assert "| 0M-1M | 100 | 200 | 150 to 250 | 0.50 |" in out
+    assert "| 1M-2M | 250 | 400 | 300 to 500 | 0.62 |" in out
+    assert "2M-3M" not in out  # the run has not reached 3M frames
+    assert (tmp_path / "beside.png").stat().st_size > 0
+    curve = dopamine.read_published(str(published), "IQN", "nature")
+    assert curve == {1: (100.0, 90.0, 110.0)}
+
+
+def test_dopamine_without_the_curve_asked_for_is_a_one_line_error(tmp_path, capsys):
+    published = tmp_path / "dopamine.csv"
+    published.write_text(PUBLISHED)
+    write_log(tmp_path / "run", [(1_000_000, 0.2, 2, 100)])
+    for args, message in ((["--agent", "C51"], "has no curve of C51 on impala: it has IQN on impala, IQN on nature"),
+                          (["--published", str(tmp_path / "none.csv")], "does not exist")):
+        with pytest.raises(SystemExit) as exit_:
+            dopamine.main([str(tmp_path / "run"), "--published", str(published), *args])
+        assert exit_.value.code == 1 and message in capsys.readouterr().err
+
+
+def test_the_committed_table_holds_dopamine_s_iqn_on_impala():
+    curve = dopamine.read_published(dopamine.PUBLISHED, "IQN", "impala")
+    assert sorted(curve) == list(range(1, 201)) and curve[40][0] == pytest.approx(14990.8)

@@ -31,29 +31,11 @@ def evaluated_networks(out):
     return sorted(glob.glob(os.path.join(evaluated_dir(out), "step-*.safetensors")))
 
 
-def use_bf16(precision, device):
-    """bf16 compute (weights stay float32) where the hardware has it: AMX or AVX512-BF16 CPUs, GPUs.
-
-    On a 2-core Xeon with AMX it makes a gradient update about 1.5 times faster; on a CPU without
-    bf16 instructions (AVX2 only, as some AMD EPYCs) it would be emulated, slower than float32, so
-    'auto' keeps float32 there.
-    """
-    if precision == "fp32":
-        return False
-    if device.type == "cuda":
-        supported = torch.cuda.is_bf16_supported()
-    else:
-        supported = torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    if precision == "bf16" and not supported:
-        raise bot_common.UserError("--precision bf16: this machine has no fast bf16 arithmetic; use auto or fp32")
-    return supported
-
-
 def note_machine(progress, args):
     """This start's machine and arithmetic, added to progress["machines"] ([[step, machine], ...],
     kept in the checkpoint) where they differ from the last start's: a run resumed on another
     computer says so in its cards. Returns the description."""
-    machine = f"{hardware()}, {'bf16 autocast' if args.bf16 else 'float32'}"
+    machine = f"{hardware()}, {atari_model.arithmetic(args.bf16)}"
     machines = progress.setdefault("machines", [])  # a checkpoint older than the list begins it here
     if not machines or machines[-1][1] != machine:
         machines.append([progress["step"], machine])

@@ -12,7 +12,6 @@ after S. Everything a run will do is then fixed when it starts, and one command 
 
 import argparse
 import json
-import os
 import sys
 
 import atari_model
@@ -68,7 +67,7 @@ def build_parser(hp):
     export_mode.add_argument("--average", type=pos, metavar="K", default=None,
         help="write the mean of the weights of the newest K networks in OUT/evaluated as "
              "OUT/average.safetensors (with its card) and exit")
-    add("--threads", type=pos, default=os.cpu_count() or 1, help="CPU threads for torch")
+    add("--threads", type=pos, default=bot_common.cpu_cores(), help="CPU threads for torch")
     add("--seed", type=bot_common.seed_int, default=0, help="seed for every random number generator")
     add("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where the network runs")
     add("--precision", choices=["auto", "bf16", "fp32"], default="auto",

@@ -24,6 +24,7 @@ class Records:
         # games that ended after the last log row and before the checkpoint go in the next row
         self.window.scores += progress.pop("window_scores", [])
         self.start_step, self.last_checkpoint = progress["step"], self.stopwatch.hours()
+        self.plotted_step = None  # an evaluation draws the curve; a stop right after it need not again
         self.bar = tqdm(total=args.steps, initial=progress["step"], unit="step", dynamic_ncols=True,
                         mininterval=1.0 if sys.stderr.isatty() else 30.0, desc="training")
 
@@ -44,6 +45,7 @@ class Records:
         evaluation_due = crossed(progress["step"], args.num_envs, args.eval_every)
         if evaluation_due and learner.updates != progress["evaluated_updates"]:
             models.evaluate(learner, args, progress, self.stopwatch, self.device)
+            self.plotted_step = progress["step"]
         if (self.stopwatch.hours() - self.last_checkpoint) * 60 > args.checkpoint_minutes:
             self.checkpoint()
 
@@ -59,12 +61,13 @@ class Records:
         self.last_checkpoint = self.stopwatch.hours()
 
     def close(self):
-        """The bar closed; a last checkpoint and the curve, if the run went on since it started.
-        Returns whether it wrote them."""
+        """The bar closed; a last checkpoint and the curve (unless an evaluation drew it at this
+        step), if the run went on since it started. Returns whether it wrote them."""
         self.bar.close()
         if self.progress["step"] > self.start_step:
             self.checkpoint()
-            models.plot(self.args)
+            if self.plotted_step != self.progress["step"]:
+                models.plot(self.args)
             return True
         return False
 
