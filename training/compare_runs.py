@@ -1,6 +1,6 @@
 """Training runs side by side: their training-game scores at equal frames and at equal hours.
 
-    python -m training.compare_runs models/pilot-iqn models/pilot-qr --png models/pilots.png
+    python -m training.compare_runs models/pilot-iqn models/pilot-qr --png results/pilots.png
 
 Each figure is the mean score of the training games (epsilon-greedy, all lives) that ended in a
 window before the point: the last --frames-every million emulator frames, or the last
