@@ -52,8 +52,9 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     next_game = len(envs)
     active = list(range(len(envs)))
     frames = 0
+    arithmetic = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16)
     while active:
-        with torch.no_grad(), torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16):
+        with torch.no_grad(), arithmetic:
             quantiles = network.quantiles(torch.from_numpy(stack.frames[active]).to(device)).float()
         actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
         explore = rng.random(len(active)) < epsilon
