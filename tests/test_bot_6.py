@@ -420,10 +420,12 @@ def test_precision_is_bf16_where_fast_and_games_run_side_by_side(run_here):
 
 
 def test_bf16_play_chooses_the_float32_actions_on_real_screens():
-    """The shipped network on 64 screens of a game: in bf16 autocast its values stay within a few
-    hundredths of float32's (measured: 0.023 at most, in clipped rewards), and it picks the same
-    action on nearly every screen (measured: 58 of 64; where the two best actions lie closer than
-    bf16's rounding, either may win)."""
+    """The shipped network on 64 screens of a game, its values computed as play computes them (the
+    quantiles in bf16 autocast, their mean in float32): they stay within a few hundredths of
+    float32's (measured: 0.010 at most, in clipped rewards) and it picks the same action on nearly
+    every screen (measured: 64 of 64; where the two best actions lie closer than bf16's rounding,
+    either may win). A mean taken in bf16 too would round Q-values near 6 to steps of 0.03, wider
+    than the median gap between the two best actions."""
     network = atari_model.load_model(SHIPPED)
     env = atari_model.make_env("SpaceInvaders-v0", network.screen)
     obs, _ = env.reset(seed=3)
@@ -436,8 +438,9 @@ def test_bf16_play_chooses_the_float32_actions_on_real_screens():
     env.close()
     states = torch.from_numpy(np.stack(states))
     with torch.no_grad():
-        exact = network.q_values(states)
+        exact = network.quantiles(states).mean(dim=2)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            rounded = network.q_values(states).float()
+            rounded = network.quantiles(states).float()
+        rounded = rounded.mean(dim=2)
     assert (rounded - exact).abs().max() < 0.05
-    assert (rounded.argmax(1) == exact.argmax(1)).float().mean() > 0.8
+    assert (rounded.argmax(1) == exact.argmax(1)).float().mean() > 0.9
