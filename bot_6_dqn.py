@@ -18,6 +18,14 @@ MAX_PARALLEL = 16  # games played side by side, one forward pass for all of them
 VIDEO_FPS = 20  # one video frame per agent step (2-4 emulator frames)
 
 
+def predict_quantiles(network, frames, bf16=False):
+    """The quantiles of the return, [B, A, N] in float32, as play chooses from them: the forward
+    pass in bf16 autocast when bf16, the result in float32 so that Q, their mean, is not rounded
+    to bf16's steps (0.03 wide near Q = 6, more than the usual gap between the two best actions)."""
+    with torch.no_grad(), torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=bf16):
+        return network.quantiles(frames).float()
+
+
 def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="cpu",
          max_steps=None, record=None, on_game_end=None, on_frames=None, show_values=False, bf16=False):
     """Play `episodes` full games side by side; return (scores in game order, frames played).
@@ -52,10 +60,8 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     next_game = len(envs)
     active = list(range(len(envs)))
     frames = 0
-    arithmetic = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16)
     while active:
-        with torch.no_grad(), arithmetic:
-            quantiles = network.quantiles(torch.from_numpy(stack.frames[active]).to(device)).float()
+        quantiles = predict_quantiles(network, torch.from_numpy(stack.frames[active]).to(device), bf16)
         actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
         explore = rng.random(len(active)) < epsilon
         actions[explore] = rng.integers(n_actions, size=int(explore.sum()))

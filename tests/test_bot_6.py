@@ -11,6 +11,7 @@ from safetensors.torch import save_file
 
 import atari_model
 import bot_6_compare
+import bot_6_dqn
 from conftest import ROOT
 
 SHIPPED = os.path.join(ROOT, "models", "SpaceInvaders-v0.safetensors")
@@ -420,12 +421,11 @@ def test_precision_is_bf16_where_fast_and_games_run_side_by_side(run_here):
 
 
 def test_bf16_play_chooses_the_float32_actions_on_real_screens():
-    """The shipped network on 64 screens of a game, its values computed as play computes them (the
-    quantiles in bf16 autocast, their mean in float32): they stay within a few hundredths of
-    float32's (measured: 0.010 at most, in clipped rewards) and it picks the same action on nearly
-    every screen (measured: 64 of 64; where the two best actions lie closer than bf16's rounding,
-    either may win). A mean taken in bf16 too would round Q-values near 6 to steps of 0.03, wider
-    than the median gap between the two best actions."""
+    """The shipped network on 64 screens of a game, its values computed as play computes them
+    (bot_6_dqn.predict_quantiles: the quantiles in bf16 autocast, their mean in float32): they stay
+    within a few hundredths of float32's (measured: 0.010 at most, in clipped rewards) and it picks
+    the same action on nearly every screen (measured: 64 of 64; where the two best actions lie closer than bf16's rounding,
+    either may win)."""
     network = atari_model.load_model(SHIPPED)
     env = atari_model.make_env("SpaceInvaders-v0", network.screen)
     obs, _ = env.reset(seed=3)
@@ -437,10 +437,7 @@ def test_bf16_play_chooses_the_float32_actions_on_real_screens():
         states.append(stack.frames[0].copy())
     env.close()
     states = torch.from_numpy(np.stack(states))
-    with torch.no_grad():
-        exact = network.quantiles(states).mean(dim=2)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            rounded = network.quantiles(states).float()
-        rounded = rounded.mean(dim=2)
+    exact = bot_6_dqn.predict_quantiles(network, states).mean(dim=2)
+    rounded = bot_6_dqn.predict_quantiles(network, states, bf16=True).mean(dim=2)
     assert (rounded - exact).abs().max() < 0.05
     assert (rounded.argmax(1) == exact.argmax(1)).float().mean() > 0.9
