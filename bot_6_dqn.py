@@ -66,7 +66,7 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
         explore = rng.random(len(active)) < epsilon
         actions[explore] = rng.integers(n_actions, size=int(explore.sum()))
         if show_values and active[0] == 0 and game_of[0] == 0:
-            values.append((quantiles[0].float().cpu().numpy(), int(actions[0])))
+            values.append((quantiles[0].cpu().numpy(), int(actions[0])))
         still_active, played = [], 0
         for slot, action in zip(active, actions):
             env = envs[slot]

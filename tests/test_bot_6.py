@@ -424,8 +424,8 @@ def test_bf16_play_chooses_the_float32_actions_on_real_screens():
     """The shipped network on 64 screens of a game, its values computed as play computes them
     (bot_6_dqn.predict_quantiles: the quantiles in bf16 autocast, their mean in float32): they stay
     within a few hundredths of float32's (measured: 0.010 at most, in clipped rewards) and it picks
-    the same action on nearly every screen (measured: 64 of 64; where the two best actions lie closer than bf16's rounding,
-    either may win)."""
+    the same action on nearly every screen (measured: 64 of 64; where the two best actions lie
+    closer than bf16's rounding, either may win)."""
     network = atari_model.load_model(SHIPPED)
     env = atari_model.make_env("SpaceInvaders-v0", network.screen)
     obs, _ = env.reset(seed=3)
