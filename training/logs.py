@@ -151,10 +151,12 @@ def plot_curve(train_csv, eval_csv, png, title):
             if changes:
                 for ax, x_key, scale in axes:
                     ax.axvline(float(before[x_key]) / scale, color="tab:green", linestyle="--", linewidth=1)
-                # written upwards along the line, so that changes close together stay legible
-                by_frames.annotate(", ".join(changes), (float(before["frames"]) / 1e6, 0),
-                                   xycoords=("data", "axes fraction"), xytext=(2, 3), textcoords="offset points",
-                                   rotation=90, ha="left", va="bottom", fontsize=8, color="tab:green")
+                # written downwards from the top along the line, so that changes close together stay
+                # legible, where the scores (which rise over a run) leave the panel emptiest
+                by_frames.annotate(", ".join(changes), (float(before["frames"]) / 1e6, 1),
+                                   xycoords=("data", "axes fraction"), xytext=(2, -3), textcoords="offset points",
+                                   rotation=90, ha="left", va="top", fontsize=8, color="tab:green",
+                                   bbox=dict(facecolor="white", edgecolor="none", alpha=0.7, pad=1))
     games = "/".join(sorted({r["games"] for r in evals}, key=int))  # the count may change on resume
     for ax, x_key, scale in axes:
         if evals:
@@ -163,8 +165,12 @@ def plot_curve(train_csv, eval_csv, png, title):
             ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
         for score, who in PUBLISHED_SCORES:
             ax.axhline(score, color="grey", linestyle=":", linewidth=1)
-            ax.annotate(f"{who} ({score})", (1, score), xycoords=("axes fraction", "data"), xytext=(-3, 3),
-                        textcoords="offset points", ha="right", fontsize=8, color="grey")
+            if ax is by_hours:  # named once, outside the shared y axis's right end, where no score is drawn;
+                # the lowest line's name below it and the others' above, so that close lines keep theirs apart
+                below = score == min(s for s, _ in PUBLISHED_SCORES)
+                ax.annotate(f"{who} ({score})", (1, score), xycoords=("axes fraction", "data"),
+                            xytext=(3, -1 if below else 1), textcoords="offset points", ha="left",
+                            va="top" if below else "bottom", fontsize=8, color="grey", annotation_clip=False)
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # the hours panel has nothing to name before the first evaluation
             ax.legend(loc="upper left", fontsize=8)
