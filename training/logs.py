@@ -163,17 +163,19 @@ def plot_curve(train_csv, eval_csv, png, title):
             x, mean, std = column(evals, x_key, scale), column(evals, "score_mean"), column(evals, "score_std")
             ax.plot(x, mean, "o-", color="tab:red", label=f"evaluation ({games} games: mean, ± 1 std)")
             ax.fill_between(x, mean - std, mean + std, color="tab:red", alpha=0.15)
-        for score, who in PUBLISHED_SCORES:
+        for score, _ in PUBLISHED_SCORES:
             ax.axhline(score, color="grey", linestyle=":", linewidth=1)
-            if ax is by_hours:  # named once, outside the shared y axis's right end, where no score is drawn;
-                # the lowest line's name below it and the others' above, so that close lines keep theirs apart
-                below = score == min(s for s, _ in PUBLISHED_SCORES)
-                ax.annotate(f"{who} ({score})", (1, score), xycoords=("axes fraction", "data"),
-                            xytext=(3, -1 if below else 1), textcoords="offset points", ha="left",
-                            va="top" if below else "bottom", fontsize=8, color="grey", annotation_clip=False)
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # the hours panel has nothing to name before the first evaluation
             ax.legend(loc="upper left", fontsize=8)
+    # the published scores named once, outside the shared y axis's right end, where no score is drawn;
+    # the lowest line's name below it and the others' above, so that close lines keep theirs apart
+    lowest = min(score for score, _ in PUBLISHED_SCORES)
+    for score, who in PUBLISHED_SCORES:
+        below = score == lowest
+        by_hours.annotate(f"{who} ({score})", (1, score), xycoords=("axes fraction", "data"),
+                          xytext=(3, -1 if below else 1), textcoords="offset points", ha="left",
+                          va="top" if below else "bottom", fontsize=8, color="grey", annotation_clip=False)
     by_frames.set_xlabel("emulator frames (millions)")
     by_frames.set_ylabel("game score (all lives)")
     by_hours.set_xlabel("training hours")
