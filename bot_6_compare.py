@@ -14,6 +14,7 @@ import time
 import atari_model
 import bot_6_dqn
 import bot_common
+import progress_file
 
 NUM_EPISODES = 32  # games per candidate: a 32-game mean has a standard error near 50, enough to drop the weak
 SEED = 1000  # outside the seeds of the training run's own evaluations (10,000 and up)
@@ -43,15 +44,17 @@ def result_line(result):
 
 
 def compare(paths, episodes, seed, env_id=bot_6_dqn.ENV_ID, epsilon=bot_6_dqn.EVAL_EPSILON, device="cpu",
-            max_steps=None, on_result=None, screen="model", bf16=False):
+            max_steps=None, on_result=None, screen="model", bf16=False, progress=None):
     """Play `episodes` games of every model in `paths`, each on the same seeds; return their
     summaries, best mean first. Every file is loaded (and checked) before any game is played.
     screen: "model" (each network sees the screen it was trained on) or a key of SCREENS; bf16:
-    the forward passes in bf16 autocast."""
+    the forward passes in bf16 autocast. progress: a progress_file.ProgressFile to keep the games
+    in and go on from (the models it holds as played out are not played again)."""
     networks = [bot_6_dqn.show_screen(atari_model.load_model(path, device), screen) for path in paths]
     results = []
-    for path, network in zip(paths, networks):
-        scores, _ = bot_6_dqn.play(network, episodes, seed, env_id, epsilon, device, max_steps, bf16=bf16)
+    for index, (path, network) in enumerate(zip(paths, networks)):
+        scores, _ = progress_file.play_once(progress, index, lambda: bot_6_dqn.play(
+            network, episodes, seed, env_id, epsilon, device, max_steps, bf16=bf16, progress=progress))
         results.append(summarize(path, scores))
         if on_result:
             on_result(results[-1])
@@ -77,18 +80,23 @@ def main(argv=None):
     start = time.perf_counter()
     try:
         device = bot_6_dqn.prepare_play(args)
+        progress = bot_6_dqn.open_progress(args, args.models, device)
         ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
                           on_result=lambda result: print(result_line(result), flush=True), screen=args.screen,
-                          bf16=args.bf16)
+                          bf16=args.bf16, progress=progress)
+    except progress_file.Stopped:
+        bot_6_dqn.stopped(args)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
-    print(f"Ranking, {args.episodes} games each on seed {args.seed} (mean ± standard error), "
-          f"{time.perf_counter() - start:.0f} s:")
+    seconds = time.perf_counter() - start if progress is None else progress.seconds()
+    print(f"Ranking, {args.episodes} games each on seed {args.seed} (mean ± standard error), {seconds:.0f} s:")
     for place, result in enumerate(ranking, 1):
         print(f"{place:3d}. {result_line(result)}")
     for place, result in enumerate(ranking[1:], 2):
         difference, se, ratio = lead(ranking[0], result)
         print(f"  1. leads {place}. by {difference:.1f} ± {se:.1f}: {ratio:.1f} standard errors of the difference")
+    if progress is not None:  # the games are done and reported: nothing is left to go on from
+        progress.remove()
     return ranking
 
 

@@ -9,6 +9,7 @@ import torch
 
 import atari_model
 import bot_common
+import progress_file
 
 ENV_ID = "SpaceInvaders-v0"  # the tutorial's game: sticky actions 0.25, 2-4 frames per step
 MODEL_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "models", "SpaceInvaders-v0.safetensors")
@@ -27,7 +28,8 @@ def predict_quantiles(network, frames, bf16=False):
 
 
 def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="cpu",
-         max_steps=None, record=None, on_game_end=None, on_frames=None, show_values=False, bf16=False):
+         max_steps=None, record=None, on_game_end=None, on_frames=None, show_values=False, bf16=False,
+         progress=None):
     """Play `episodes` full games side by side; return (scores in game order, frames played).
 
     Up to MAX_PARALLEL games run at once, one environment each, seeded once with seed + slot;
@@ -37,7 +39,9 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     with the emulator frames it played in all games. show_values: the video shows beside each
     screen the quantiles the network predicts for each action (value_panel.py). The games show the
     screen the network was trained on (network.screen). bf16: the forward pass in bf16 autocast
-    (the weights stay float32).
+    (the weights stay float32). progress: a progress_file.ProgressFile that the games are written
+    to every few minutes and on Ctrl-C or SIGTERM (then progress_file.Stopped is raised), and that
+    they go on from if it holds games in progress.
     """
     rng = np.random.default_rng(seed)
     envs = [atari_model.make_env(env_id, network.screen, disable_env_checker=True)
@@ -60,7 +64,13 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     next_game = len(envs)
     active = list(range(len(envs)))
     frames = 0
+    if progress is not None and progress.in_progress is not None:  # go on where the last run stopped
+        rng, kept = progress.restore(envs, stack)
+        game_of, scores, steps, game_frames, next_game, active, frames = (kept[name] for name in progress_file.GAMES)
     while active:
+        if progress is not None and progress.due():  # the games as they stand, every few minutes and at a stop
+            progress.save(envs, stack, rng, dict(zip(progress_file.GAMES, (game_of, scores, steps, game_frames,
+                                                                            next_game, active, frames))))
         quantiles = predict_quantiles(network, torch.from_numpy(stack.frames[active]).to(device), bf16)
         actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
         explore = rng.random(len(active)) < epsilon
@@ -199,6 +209,9 @@ def add_play_options(parser):
                         help="arithmetic of the forward pass (default auto: bf16 where the hardware is fast "
                              "at it and two or more games run side by side; one game alone runs faster in "
                              "float32)")
+    parser.add_argument("--progress-file", metavar="PATH", default=None,
+                        help="keep the games in progress in PATH (every 5 minutes, and on Ctrl-C or kill): "
+                             "the same command run again goes on from them; removed when the games are done")
 
 
 def show_screen(network, screen):
@@ -219,6 +232,27 @@ def prepare_play(args):
     args.bf16 = atari_model.use_bf16(args.precision, device) and (args.precision == "bf16" or side_by_side > 1)
     bot_common.check_env_id(args.env)
     return device
+
+
+def games_identity(args, model_paths, device):
+    """What fixes the games a command plays, as a --progress-file names it: a run that goes on
+    from the file must ask for the same games."""
+    return {"models": [progress_file.file_digest(path) for path in model_paths], "env": args.env,
+            "seed": args.seed, "episodes": args.episodes, "epsilon": args.epsilon, "max_steps": args.max_steps,
+            "screen": args.screen, "arithmetic": atari_model.arithmetic(args.bf16), "device": device.type}
+
+
+def open_progress(args, model_paths, device):
+    """The --progress-file of the command (None without one); says on stderr what it goes on from."""
+    progress = progress_file.open_progress(args.progress_file, games_identity(args, model_paths, device))
+    if progress is not None and progress.going_on_line():
+        print(progress.going_on_line(), file=sys.stderr)
+    return progress
+
+
+def stopped(args):
+    bot_common.fail(f"stopped: the games so far are kept in {args.progress_file}; run the same command "
+                    f"again to go on from them", code=130)
 
 
 def parse_args(argv):
@@ -243,6 +277,8 @@ def parse_args(argv):
             parser.error(f"--record {args.record}: the folder {folder} does not exist; create it first")
         if not os.access(folder, os.W_OK):
             parser.error(f"--record {args.record}: the folder {folder} cannot be written to")
+    if args.record and args.progress_file:
+        parser.error("--record keeps the video in memory, which a stop would lose: leave out --progress-file")
     if args.show_values and not args.record:
         parser.error("--show-values draws on the video: give --record PATH too")
     if args.save_score and args.screen != "model":
@@ -255,14 +291,21 @@ def main(argv=None):
     try:
         device = prepare_play(args)
         network = show_screen(atari_model.load_model(args.model, device), args.screen)
+        progress = open_progress(args, [args.model], device)
         start = time.perf_counter()
+        if progress is not None:  # the games that ended before the stop, reported again
+            for score in progress.ended_scores(0):
+                print("Reward: %d" % score, flush=True)
         with GamesBar(args.episodes) as bar:
-            scores, frames = play(network, args.episodes, args.seed, args.env, args.epsilon, device,
-                                  args.max_steps, args.record, on_game_end=bar.game_ended, on_frames=bar.update,
-                                  show_values=args.show_values, bf16=args.bf16)
+            scores, frames = progress_file.play_once(progress, 0, lambda: play(
+                network, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps, args.record,
+                on_game_end=bar.game_ended, on_frames=bar.update, show_values=args.show_values, bf16=args.bf16,
+                progress=progress))
+    except progress_file.Stopped:
+        stopped(args)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
-    seconds = time.perf_counter() - start
+    seconds = time.perf_counter() - start if progress is None else progress.seconds()
     if args.record:
         print(f"video of the first game written to {os.path.abspath(args.record)}", file=sys.stderr)
     bot_common.print_game_rewards(scores)
@@ -275,6 +318,8 @@ def main(argv=None):
                          "arithmetic": atari_model.arithmetic(args.bf16), **summary,
                          "mean": round(summary["mean"], 2), "std": round(summary["std"], 2)}
         atari_model.write_card(args.model, card)
+    if progress is not None:  # the games are done and reported: nothing is left to go on from
+        progress.remove()
     return scores
 
 

@@ -1,0 +1,126 @@
+"""--progress-file: long plays of bot_6 stop and go on to the games an unbroken run plays."""
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import atari_model
+import bot_6_dqn
+import bot_common
+import progress_file
+from conftest import ROOT
+
+
+@pytest.fixture
+def untrained(tmp_path):
+    """A small untrained network (the Nature torso, 5 quantiles): cheap games whose course
+    depends on its outputs and on the random actions."""
+    torch.manual_seed(0)
+    path = str(tmp_path / "untrained.safetensors")
+    atari_model.save_model(atari_model.QNetwork(6, 5), path, {"env": "SpaceInvaders-v0"})
+    return path
+
+
+def stop_at(progress, call):
+    """Make the progress file's play stop (as at a Ctrl-C) at its call-th check of due()."""
+    due, calls = progress.due, []
+
+    def counted():
+        calls.append(1)
+        if len(calls) == call:
+            progress.stopping.append(signal.SIGINT)
+        return due()
+
+    progress.due = counted
+    return progress
+
+
+def test_a_stopped_play_goes_on_to_the_games_of_an_unbroken_one(untrained, tmp_path, monkeypatch):
+    torch.set_num_threads(1)
+    network = atari_model.load_model(untrained)
+    monkeypatch.setattr(bot_6_dqn, "MAX_PARALLEL", 2)  # five games in two slots: ended games hand slots on
+    games = dict(episodes=5, seed=3, epsilon=0.5, max_steps=120)
+    unbroken = bot_6_dqn.play(network, **games)
+    assert len(set(unbroken[0])) > 1  # games that differ: a resume that lost the course would show
+    path, identity = str(tmp_path / "games.safetensors"), {"seed": 3}
+    for call in (70, 150):  # stopped twice: once within the first games, once after slots changed hands
+        with pytest.raises(progress_file.Stopped):
+            bot_6_dqn.play(network, **games, progress=stop_at(progress_file.ProgressFile(path, identity), call))
+    progress = progress_file.ProgressFile(path, identity)
+    kept = progress.in_progress[0]
+    going_on = {kept["game_of"][slot] for slot in kept["active"]}
+    ended = progress.ended_scores(0)
+    assert 0 < len(ended) < 5 and ended == [unbroken[0][game] for game in range(kept["next_game"])
+                                             if game not in going_on]
+    assert bot_6_dqn.play(network, **games, progress=progress) == unbroken  # the same scores and frames
+
+    with pytest.raises(bot_common.UserError, match="its seed differ"):
+        progress_file.ProgressFile(path, {"seed": 4})
+    (tmp_path / "junk.safetensors").write_bytes(b"not safetensors")
+    with pytest.raises(bot_common.UserError, match="cannot be read"):
+        progress_file.ProgressFile(str(tmp_path / "junk.safetensors"), identity)
+
+
+def test_models_played_out_are_read_back_not_played(tmp_path):
+    path = str(tmp_path / "games.safetensors")
+    progress_file.ProgressFile(path, {"seed": 1}).model_played_out([10.0, 20.0], 900)
+
+    def play_again():
+        raise AssertionError("a model played out was played again")
+
+    assert progress_file.play_once(progress_file.ProgressFile(path, {"seed": 1}), 0, play_again) == ([10.0, 20.0], 900)
+
+
+def test_the_command_goes_on_from_its_file_and_refuses_another(run_here, untrained, tmp_path):
+    path = str(tmp_path / "games.safetensors")
+    command = ["--model", untrained, "--episodes", 4, "--max-steps", 100, "--epsilon", 0.5, "--seed", 5,
+               "--threads", 1]
+    unbroken = run_here("bot_6_dqn.py", *command)
+    assert unbroken.returncode == 0, unbroken.stderr
+    args = bot_6_dqn.parse_args([str(a) for a in command] + ["--progress-file", path])
+    device = bot_6_dqn.prepare_play(args)
+    progress = stop_at(bot_6_dqn.open_progress(args, [untrained], device), 60)
+    with pytest.raises(progress_file.Stopped):
+        bot_6_dqn.play(atari_model.load_model(untrained), 4, 5, epsilon=0.5, max_steps=100, progress=progress)
+
+    other = run_here("bot_6_dqn.py", *command[:-4], "--seed", 6, "--threads", 1, "--progress-file", path)
+    assert other.returncode == 1 and other.stdout == "" and "Traceback" not in other.stderr
+    assert other.stderr.strip().splitlines()[-1].endswith("(its seed differ): delete it to play the games from "
+                                                          "the start, or give another --progress-file")
+    assert os.path.exists(path)  # refused, not overwritten
+
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    unwritable = run_here("bot_6_dqn.py", *command, "--progress-file", blocked / "games.safetensors")
+    assert unwritable.returncode == 1 and unwritable.stdout == ""  # refused before any game
+    assert "could not be written" in unwritable.stderr.strip().splitlines()[-1]
+
+    resumed = run_here("bot_6_dqn.py", *command, "--progress-file", path)
+    assert resumed.returncode == 0 and "going on from" in resumed.stderr
+    assert resumed.stdout.splitlines()[:5] == unbroken.stdout.splitlines()[:5]  # every game and the mean
+    assert not os.path.exists(path)  # done: nothing left to go on from
+
+
+def test_kill_keeps_the_games_and_compare_goes_on(untrained, tmp_path):
+    shipped = os.path.join(ROOT, "models", "SpaceInvaders-v0.safetensors")
+    path = str(tmp_path / "games.safetensors")
+    command = [sys.executable, os.path.join(ROOT, "bot_6_compare.py"), untrained, shipped, "--episodes", "3",
+               "--max-steps", "150", "--threads", "1", "--progress-file", path]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = process.stdout.readline()  # the untrained model's line: the shipped network's games have begun
+    assert first.endswith(f"{untrained}\n"), process.stderr.read()
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130 and "Traceback" not in stderr
+    assert stderr.strip().splitlines()[-1] == (f"error: stopped: the games so far are kept in {path}; run the "
+                                               f"same command again to go on from them")
+    resumed = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    unbroken = subprocess.run(command[:-2], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and "1 model(s) played out" in resumed.stderr, resumed.stderr
+    lines, unbroken_lines = resumed.stdout.splitlines(), unbroken.stdout.splitlines()
+    assert len(lines) == 6 and lines[:2] + lines[3:] == unbroken_lines[:2] + unbroken_lines[3:]  # all but the time
+    assert not os.path.exists(path)
