@@ -81,9 +81,10 @@ def main(argv=None):
     try:
         device = bot_6_dqn.prepare_play(args)
         progress = bot_6_dqn.open_progress(args, args.models, device)
-        ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
-                          on_result=lambda result: print(result_line(result), flush=True), screen=args.screen,
-                          bf16=args.bf16, progress=progress)
+        with progress_file.stops_caught(progress):
+            ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
+                              on_result=lambda result: print(result_line(result), flush=True), screen=args.screen,
+                              bf16=args.bf16, progress=progress)
     except progress_file.Stopped:
         bot_6_dqn.stopped(args)
     except bot_common.UserError as error:

@@ -296,7 +296,7 @@ def main(argv=None):
         if progress is not None:  # the games that ended before the stop, reported again
             for score in progress.ended_scores(0):
                 print("Reward: %d" % score, flush=True)
-        with GamesBar(args.episodes) as bar:
+        with progress_file.stops_caught(progress), GamesBar(args.episodes) as bar:
             scores, frames = progress_file.play_once(progress, 0, lambda: play(
                 network, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps, args.record,
                 on_game_end=bar.game_ended, on_frames=bar.update, show_values=args.show_values, bf16=args.bf16,

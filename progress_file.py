@@ -159,17 +159,6 @@ class ProgressFile:
         self.finished.append({"scores": scores, "frames": frames})
         self.write()
 
-    @contextlib.contextmanager
-    def stops_caught(self):
-        """Ctrl-C and SIGTERM only note the stop; play() writes its games and raises Stopped."""
-        handlers = {s: signal.signal(s, lambda signum, frame: self.stopping.append(signum))
-                    for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield self
-        finally:
-            for s, handler in handlers.items():
-                signal.signal(s, handler)
-
     def remove(self):
         if os.path.exists(self.path):
             os.remove(self.path)
@@ -183,12 +172,27 @@ def play_once(progress, index, play):
     if index < len(progress.finished):
         done = progress.finished[index]
         return done["scores"], done["frames"]
-    with progress.stops_caught():
-        scores, frames = play()
-    progress.model_played_out(scores, frames)
-    if progress.stopping:  # the stop came after play()'s last look: the next model is not begun
+    if progress.stopping:  # the stop came between two models: the next is not begun
         raise Stopped
+    scores, frames = play()
+    progress.model_played_out(scores, frames)
     return scores, frames
+
+
+@contextlib.contextmanager
+def stops_caught(progress):
+    """While a command plays with a progress file, Ctrl-C and SIGTERM only note the stop: play()
+    writes its games and raises Stopped. Without a file (progress None) they do what they did."""
+    if progress is None:
+        yield
+        return
+    handlers = {s: signal.signal(s, lambda signum, frame: progress.stopping.append(signum))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
 
 
 def open_progress(path, identity):
