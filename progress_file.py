@@ -114,10 +114,10 @@ class ProgressFile:
         """What the file holds, for stderr, or None where it held nothing yet."""
         if not self.finished and self.in_progress is None:
             return None
-        models = f"{len(self.finished)} model(s) played out, " if self.finished else ""
         ended = len(self.ended_scores(len(self.finished)))
-        return (f"going on from {self.path}: {models}{ended} game(s) of the next ended "
-                f"({self.earlier_seconds:.0f} s of play before)")
+        held = (f"{len(self.finished)} model(s) played out, {ended} game(s) of the next ended" if self.finished
+                else f"{ended} game(s) ended")
+        return f"going on from {self.path}: {held} ({self.earlier_seconds:.0f} s of play before)"
 
     # --- inside play() ---
 
