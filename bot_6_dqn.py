@@ -148,6 +148,11 @@ def encode_video(path, rgb_frames):
     bot_common.atomic_write(path, write)
 
 
+def print_reward(score):
+    """The tutorial's report line for one game."""
+    print("Reward: %d" % score, flush=True)
+
+
 class GamesBar:
     """The progress of the games on the terminal's stderr (none where stderr is not a terminal):
     frames played, games finished, the mean score so far and the time left, estimated from the
@@ -167,7 +172,7 @@ class GamesBar:
 
     def game_ended(self, game, score, frames):
         self.bar.clear()
-        print("Reward: %d" % score, flush=True)
+        print_reward(score)
         self.ended.append(score)
         self.ended_frames += frames
         self.bar.set_description(f"{len(self.ended)}/{self.episodes} games", refresh=False)
@@ -295,7 +300,7 @@ def main(argv=None):
         start = time.perf_counter()
         if progress is not None:  # the games that ended before the stop, reported again
             for score in progress.ended_scores(0):
-                print("Reward: %d" % score, flush=True)
+                print_reward(score)
         with progress_file.stops_caught(progress), GamesBar(args.episodes) as bar:
             scores, frames = progress_file.play_once(progress, 0, lambda: play(
                 network, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps, args.record,
