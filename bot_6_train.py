@@ -465,7 +465,7 @@ def main(argv=None):
         bot_common.fail(f"interrupted at step {stop.args[0]}: checkpoint saved in {args.out}; "
                         f"continue with: python bot_6_train.py --out {args.out} --resume", code=130)
     print(f"best model: {model}")
-    print("best evaluation:", json.dumps(atari_model.read_card(model).get("training_eval", {})))
+    print("its evaluation:", json.dumps(atari_model.read_card(model).get("evaluation", {})))
 
 
 if __name__ == "__main__":

@@ -174,7 +174,13 @@ def test_resume_refills_the_buffer_before_learning(run_here, tmp_path):
         card = atari_model.read_card(str(out / "evaluated" / f"step-{evaluated:09d}.safetensors"))
         assert card["trained_steps"] == trained and card["trained_frames"] == int(rows[trained]["frames"])
         assert abs(card["training_hours"] - float(rows[trained]["hours"])) < 0.002  # the row's hours: a moment later
-    assert atari_model.read_card(str(out / "later.safetensors"))["trained_steps"] in (1200, 2400, 2800, 3200)
+    # later.safetensors was not there: it keeps the best of this start's evaluations, and the resume said so
+    assert f"note: {out / 'later.safetensors'} is not here" in resumed.stderr
+    kept = atari_model.read_card(str(out / "later.safetensors"))
+    started = [r for r in read_rows(out / "eval_log.csv") if int(r["step"]) > 800]
+    assert kept["evaluation"]["mean"] == max(float(r["score_mean"]) for r in started)
+    assert f'its evaluation: {json.dumps(kept["evaluation"])}' in resumed.stdout
+    assert kept["trained_steps"] in (1200, 2400, 2800, 3200)
     assert state["options"]["model_name"] == "later"
     # the name stays; --refill 400 is less than --learning-starts, so nothing is learned up to 3600
     again = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3600, "--refill", 400,
@@ -304,6 +310,27 @@ def test_a_resume_on_another_machine_adds_a_point():
     progress["machines"] = [[0, "2 CPU cores (another CPU), no GPU, bf16 autocast"]]  # as a checkpoint from elsewhere
     models.note_machine(progress, args)
     assert progress["machines"] == [[0, "2 CPU cores (another CPU), no GPU, bf16 autocast"], [5000, here]]
+
+
+def test_a_resume_without_the_best_file_keeps_the_best_of_what_follows(tmp_path, capsys):
+    """On a new disk the best network is gone, and the run's best evaluation (500) is of it: the
+    file then keeps the best of the evaluations that follow, not the first of them alone."""
+    args = argparse.Namespace(out=str(tmp_path), model_name="SpaceInvaders-v0")
+    best = models.best_model(args.out, args.model_name)
+    progress = {"evals": 3, "best_eval": 500.0}
+    models.note_missing_best(args, progress)
+    assert capsys.readouterr().err.startswith(f"note: {best} is not here")
+    kept = []
+    for mean in (100.0, 300.0, 200.0, 600.0, 550.0):
+        if models.keeps_as_best(mean, progress, best):
+            kept.append(mean)
+            open(best, "w").close()  # evaluate() copies the network there
+    assert kept == [100.0, 300.0, 600.0] and progress["best_eval"] == 600.0
+    # with the file there, a resume keeps the rule of the whole run: only a new best replaces it
+    progress = {"evals": 3, "best_eval": 500.0}
+    models.note_missing_best(args, progress)
+    assert capsys.readouterr().err == ""
+    assert [models.keeps_as_best(mean, progress, best) for mean in (300.0, 700.0, 600.0)] == [False, True, False]
 
 
 def test_old_log_rows_get_the_scheduled_values(tmp_path):

@@ -17,6 +17,30 @@ def best_model(out, model_name):
     return os.path.join(out, model_name + ".safetensors")
 
 
+def note_missing_best(args, progress):
+    """On a resume: where the best network so far is missing (a new disk, where OUT/ holds only what
+    was copied there, or a new --model-name), say so, and keep in that file the best of this start's
+    evaluations rather than only those that beat the run's best."""
+    best = best_model(args.out, args.model_name)
+    if progress["evals"] == 0 or os.path.exists(best):
+        return
+    progress["best_kept"] = -1.0
+    print(f"note: {best} is not here: from now on it keeps the best network this start evaluates "
+          f"(the run's best evaluation so far, {progress['best_eval']:.1f}, was of a network not in it)",
+          file=sys.stderr, flush=True)
+
+
+def keeps_as_best(mean, progress, best):
+    """Count an evaluation's mean in the run's best; return whether its network replaces the one
+    in `best`: it beats that network (the run's best, unless note_missing_best began the file
+    anew), or the file is missing."""
+    is_best = mean > progress.get("best_kept", progress["best_eval"]) or not os.path.exists(best)
+    progress["best_eval"] = max(mean, progress["best_eval"])
+    if is_best:
+        progress["best_kept"] = mean
+    return is_best
+
+
 def evaluated_dir(out):
     return os.path.join(out, "evaluated")
 
@@ -92,8 +116,7 @@ def evaluate(learner, args, progress, stopwatch, device):
         "games": len(scores), "score_mean": round(mean, 1), "score_std": round(summary["std"], 1),
         "score_min": summary["min"], "score_max": summary["max"]})
     best = best_model(args.out, args.model_name)
-    is_best = mean > progress["best_eval"] or not os.path.exists(best)
-    progress["best_eval"] = max(mean, progress["best_eval"])  # before the card, which reports it
+    is_best = keeps_as_best(mean, progress, best)  # before the card, which reports the run's best
     print(f"evaluation at step {progress['step']}: mean {mean:.1f} over {len(scores)} games "
           f"(best so far {progress['best_eval']:.1f})", file=sys.stderr, flush=True)
     # kept in the checkpoint: export_last gives this score while no update came after it

@@ -19,6 +19,7 @@ class Records:
 
         self.args, self.progress, self.learner, self.rng, self.device = args, progress, learner, rng, device
         logs.start_logs(args.out, progress["step"], args.schedules)
+        models.note_missing_best(args, progress)
         self.stopwatch = logs.Stopwatch(progress)
         self.window = logs.LogWindow(progress["step"], self.stopwatch)
         # games that ended after the last log row and before the checkpoint go in the next row
