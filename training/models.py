@@ -18,13 +18,11 @@ def best_model(out, model_name):
 
 
 def note_missing_best(args, progress):
-    """On a resume: where the best network so far is missing (a new disk, where OUT/ holds only what
-    was copied there, or a new --model-name), say so, and keep in that file the best of this start's
-    evaluations rather than only those that beat the run's best."""
+    """On a resume: say so where the best network so far is missing (a new disk, where OUT/ holds
+    only what was copied there, or a new --model-name); keeps_as_best then fills that file anew."""
     best = best_model(args.out, args.model_name)
     if progress["evals"] == 0 or os.path.exists(best):
         return
-    progress["best_kept"] = -1.0
     print(f"note: {best} is not here: from now on it keeps the best network this start evaluates "
           f"(the run's best evaluation so far, {progress['best_eval']:.1f}, was of a network not in it)",
           file=sys.stderr, flush=True)
@@ -32,9 +30,9 @@ def note_missing_best(args, progress):
 
 def keeps_as_best(mean, progress, best):
     """Count an evaluation's mean in the run's best; return whether its network replaces the one
-    in `best`: it beats that network (the run's best, unless note_missing_best began the file
-    anew), or the file is missing."""
-    is_best = mean > progress.get("best_kept", progress["best_eval"]) or not os.path.exists(best)
+    in `best`: the file is missing, or it beats the network the file holds (progress["best_kept"];
+    a checkpoint from before that entry holds the run's best there)."""
+    is_best = not os.path.exists(best) or mean > progress.get("best_kept", progress["best_eval"])
     progress["best_eval"] = max(mean, progress["best_eval"])
     if is_best:
         progress["best_kept"] = mean
