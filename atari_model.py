@@ -202,9 +202,12 @@ TORSOS = {
     "nature": "the Nature DQN's three convolutions (3136 features)",
     "impala": "IMPALA's residual network: three stacks of a convolution, a max pool and two residual "
               "blocks, 16, 32 and 32 channels (3872 features)",
+    "impala-half": "IMPALA's residual network at half the channels: 8, 16 and 16 (1936 features; about "
+                   "2.5 times cheaper to train in float32)",
 }
-TORSO_NAMES = {"nature": "Nature DQN", "impala": "IMPALA"}  # the same torsos, named short (curves' titles)
-IMPALA_CHANNELS = (16, 32, 32)
+# the same torsos, named short (curves' titles)
+TORSO_NAMES = {"nature": "Nature DQN", "impala": "IMPALA", "impala-half": "half-width IMPALA"}
+IMPALA_CHANNELS = {"impala": (16, 32, 32), "impala-half": (8, 16, 16)}  # the channels of each stack
 
 
 def known_screen(screen):
@@ -238,12 +241,12 @@ class ResidualBlock(nn.Module):
         return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
 
 
-def impala_convolutions():
+def impala_convolutions(stacks=IMPALA_CHANNELS["impala"]):
     """IMPALA's torso (Espeholt et al. 2018), as in Dopamine's IQN: per stack, a 3x3 convolution,
     a 3x3 max pool of stride 2 (84 -> 42 -> 21 -> 11) and two residual blocks; [B, 4, 84, 84] ->
-    [B, 32 * 11 * 11]."""
+    [B, stacks[-1] * 11 * 11]."""
     layers, channels_in = [], STACK
-    for channels in IMPALA_CHANNELS:
+    for channels in stacks:
         layers += [nn.Conv2d(channels_in, channels, kernel_size=3, padding=1),
                    nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
                    ResidualBlock(channels), ResidualBlock(channels)]
@@ -255,8 +258,9 @@ def torso_convolutions(torso):
     """The layers of a torso named in TORSOS, and how many features they give an 84x84 stack."""
     if torso == "nature":
         return nature_convolutions(), 64 * 7 * 7
-    if torso == "impala":
-        return impala_convolutions(), IMPALA_CHANNELS[-1] * 11 * 11
+    if torso in IMPALA_CHANNELS:
+        stacks = IMPALA_CHANNELS[torso]
+        return impala_convolutions(stacks), stacks[-1] * 11 * 11
     raise ValueError(f"unknown torso {torso!r}")
 
 
@@ -336,13 +340,23 @@ def read_card(model_path):
         return {}
 
 
+def check_model_file(path):
+    """Raise ModelError unless `path` is a file (a folder, a missing file, a pattern the shell did not
+    expand); return the hint that load_model's messages end with."""
+    hint = "train one with bot_6_train.py, or use the shipped models/SpaceInvaders-v0.safetensors"
+    if os.path.isdir(path):
+        raise ModelError(f"model file {path} is a folder: give a .safetensors file in it")
+    if not os.path.isfile(path):
+        unexpanded = " (no file matched the pattern)" if any(c in path for c in "*?[") else ""
+        raise ModelError(f"model file {path} not found{unexpanded}: {hint}")
+    return hint
+
+
 def load_model(path, device="cpu"):
     """Load a network saved by `save_model`. Raises ModelError with a one-line explanation."""
     from safetensors import SafetensorError, safe_open
 
-    hint = "train one with bot_6_train.py, or use the shipped models/SpaceInvaders-v0.safetensors"
-    if not os.path.isfile(path):
-        raise ModelError(f"model file {path} not found: {hint}")
+    hint = check_model_file(path)
     try:
         with safe_open(path, framework="pt", device="cpu") as f:
             metadata = f.metadata() or {}

@@ -8,12 +8,17 @@ says by how many standard errors of the difference the first leads each of the o
     python bot_6_compare.py models/evaluated/step-*.safetensors models/last.safetensors --episodes 32
 """
 
+import bot_common  # first, so that a Ctrl-C while torch loads ends in one line
+
+if __name__ == "__main__":
+    bot_common.stop_quietly_while_loading()
+
 import os
+import signal
 import time
 
 import atari_model
 import bot_6_dqn
-import bot_common
 import progress_file
 
 NUM_EPISODES = 32  # games per candidate: a 32-game mean has a standard error near 50, enough to drop the weak
@@ -33,9 +38,17 @@ def lead(first, other):
     the two means count as independent: their standard errors add in quadrature."""
     difference = first["mean"] - other["mean"]
     se = (first["se"] ** 2 + other["se"] ** 2) ** 0.5
-    if se == 0:  # every game of both scored the same (a game or two each, or a cap on steps)
-        return difference, se, 0.0 if difference == 0 else float("inf")
+    if se == 0:  # every game of each scored alike (a cap on steps, say): no spread to measure a lead by
+        return difference, se, None
     return difference, se, difference / se
+
+
+def lead_line(place, first, other):
+    difference, se, ratio = lead(first, other)
+    if ratio is None:
+        return (f"  1. leads {place}. by {difference:.1f}: every game of each scored alike, so there is no "
+                "standard error to weigh it by")
+    return f"  1. leads {place}. by {difference:.1f} ± {se:.1f}: {ratio:.1f} standard errors of the difference"
 
 
 def result_line(result):
@@ -66,6 +79,8 @@ def parse_args(argv):
     parser.add_argument("models", nargs="+", metavar="MODEL", help="safetensors models to compare")
     bot_6_dqn.add_play_options(parser)
     args = parser.parse_args(argv)
+    if args.episodes < 2:
+        parser.error("--episodes: a mean's standard error needs at least 2 games of each model")
     seen = {}
     for path in args.models:  # the same file twice would be ranked against itself
         where = os.path.realpath(path)
@@ -76,10 +91,13 @@ def parse_args(argv):
 
 
 def main(argv=None):
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C is Python's again
     args = parse_args(argv)
     start = time.perf_counter()
     try:
-        device = bot_6_dqn.prepare_play(args)
+        for path in args.models:  # before their cards are read and the progress file hashes them
+            atari_model.check_model_file(path)
+        device = bot_6_dqn.prepare_play(args, args.models)
         progress = bot_6_dqn.open_progress(args, args.models, device)
         with progress_file.stops_caught(progress):
             ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
@@ -87,6 +105,8 @@ def main(argv=None):
                               bf16=args.bf16, progress=progress)
     except progress_file.Stopped:
         bot_6_dqn.stopped(args)
+    except KeyboardInterrupt:  # without a progress file: nothing is kept
+        bot_6_dqn.interrupted()
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     seconds = time.perf_counter() - start if progress is None else progress.seconds()
@@ -94,8 +114,7 @@ def main(argv=None):
     for place, result in enumerate(ranking, 1):
         print(f"{place:3d}. {result_line(result)}")
     for place, result in enumerate(ranking[1:], 2):
-        difference, se, ratio = lead(ranking[0], result)
-        print(f"  1. leads {place}. by {difference:.1f} ± {se:.1f}: {ratio:.1f} standard errors of the difference")
+        print(lead_line(place, ranking[0], result))
     if progress is not None:  # the games are done and reported: nothing is left to go on from
         progress.remove()
     return ranking

@@ -1,6 +1,12 @@
 """Bot 6 -- a deep Q-network, trained by bot_6_train.py, plays SpaceInvaders from pixels."""
 
+import bot_common  # first, so that a Ctrl-C while torch loads ends in one line
+
+if __name__ == "__main__":
+    bot_common.stop_quietly_while_loading()
+
 import os
+import signal
 import sys
 import time
 
@@ -8,7 +14,6 @@ import numpy as np
 import torch
 
 import atari_model
-import bot_common
 import progress_file
 
 ENV_ID = "SpaceInvaders-v0"  # the tutorial's game: sticky actions 0.25, 2-4 frames per step
@@ -55,6 +60,7 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     scores = [0.0] * episodes
     steps = [0] * len(envs)
     game_frames = [0] * len(envs)  # emulator frames of each slot's game so far
+    last_steps = [None] * len(envs)  # [action, frames] of each slot's last step: what its emulator holds
     video, values = [], []  # game 0's screens; with show_values, its predictions and actions
     for slot, env in enumerate(envs):
         obs, _ = bot_common.seed_env(env, seed + slot)
@@ -66,11 +72,12 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     frames = 0
     if progress is not None and progress.in_progress is not None:  # go on where the last run stopped
         rng, kept = progress.restore(envs, stack)
-        game_of, scores, steps, game_frames, next_game, active, frames = (kept[name] for name in progress_file.GAMES)
+        game_of, scores, steps, game_frames, next_game, active, frames, last_steps = (
+            kept[name] for name in progress_file.GAMES)
     while active:
         if progress is not None and progress.due():  # the games as they stand, every few minutes and at a stop
-            progress.save(envs, stack, rng, dict(zip(progress_file.GAMES, (game_of, scores, steps, game_frames,
-                                                                            next_game, active, frames))))
+            progress.save(envs, stack, rng, dict(zip(progress_file.GAMES, (
+                game_of, scores, steps, game_frames, next_game, active, frames, last_steps))))
         quantiles = predict_quantiles(network, torch.from_numpy(stack.frames[active]).to(device), bf16)
         actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
         explore = rng.random(len(active)) < epsilon
@@ -81,7 +88,8 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
         for slot, action in zip(active, actions):
             env = envs[slot]
             obs, reward, terminated, truncated, info = env.step(int(action))
-            played += info["episode_frame_number"] - game_frames[slot]
+            last_steps[slot] = [int(action), int(info["episode_frame_number"] - game_frames[slot])]
+            played += last_steps[slot][1]
             game_frames[slot] = info["episode_frame_number"]
             game = game_of[slot]
             scores[game] += reward
@@ -97,6 +105,7 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
                     continue
                 game_of[slot], next_game, steps[slot], game_frames[slot] = next_game, next_game + 1, 0, 0
                 obs, _ = env.reset()
+                last_steps[slot] = None
                 stack.reset(slot, atari_model.preprocess(obs))
             else:
                 stack.append(slot, atari_model.preprocess(obs))
@@ -117,35 +126,57 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
 
 
 def write_video(path, rgb_frames):
-    """Write RGB frames as .mp4/.avi (cv2.VideoWriter) or .gif (cv2.imwriteanimation); a disk that
-    refuses gives a UserError."""
+    """Write RGB frames as .mp4/.avi (cv2.VideoWriter) or .gif (cv2.imwriteanimation), then read
+    the new file back: OpenCV's writers fail without a word on a full disk, leaving an empty or
+    cut file, so only a video that holds every frame takes the name (an older one stays until
+    then). Anything less gives a UserError."""
     try:
-        encode_video(path, rgb_frames)
+        bot_common.atomic_write(path, lambda tmp: encode_video(tmp, os.path.splitext(path)[1].lower(), rgb_frames))
     except OSError as error:
         raise bot_common.UserError(f"--record {path} could not be written ({bot_common.why(error)})") from None
 
 
-def encode_video(path, rgb_frames):
+def encode_video(tmp, extension, rgb_frames):
     import cv2
+    import cv2.utils.logging
 
+    # a failing writer, and the reading back of what it left, warn frame by frame: the error says it once
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in rgb_frames]
-    extension = os.path.splitext(path)[1].lower()
     if extension == ".gif":
         animation = cv2.Animation()
         animation.frames = bgr
         animation.durations = [1000 // VIDEO_FPS] * len(bgr)
-        bot_common.atomic_write(path, lambda tmp: cv2.imwriteanimation(tmp, animation))
-        return
-    fourcc = {".mp4": "mp4v", ".avi": "MJPG"}[extension]
-    height, width = bgr[0].shape[:2]
-
-    def write(tmp):
+        cv2.imwriteanimation(tmp, animation)
+    else:
+        height, width = bgr[0].shape[:2]
+        fourcc = {".mp4": "mp4v", ".avi": "MJPG"}[extension]
         writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*fourcc), VIDEO_FPS, (width, height))
         for frame in bgr:
             writer.write(frame)
         writer.release()
+    if video_frames(tmp) != len(bgr):
+        raise OSError(f"the video encoder left {video_frames(tmp)} of its {len(bgr)} frames (is the disk full?)")
 
-    bot_common.atomic_write(path, write)
+
+def video_frames(path):
+    """How many frames a video file holds, as OpenCV reads it back (0 for an empty or missing one)."""
+    import cv2
+
+    if not os.path.exists(path) or os.path.getsize(path) == 0:
+        return 0
+    saved = os.dup(2)  # OpenCV's AVI reader prints what it finds wrong in a cut file straight to stderr
+    try:
+        with open(os.devnull, "w") as quiet:
+            os.dup2(quiet.fileno(), 2)
+            capture, frames = cv2.VideoCapture(path), 0
+            while capture.read()[0]:
+                frames += 1
+            capture.release()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+    return frames
 
 
 def print_reward(score):
@@ -197,7 +228,8 @@ def score_summary(scores):
 
 def add_play_options(parser):
     """How the games are played: options shared with bot_6_compare.py."""
-    parser.add_argument("--env", default=ENV_ID, help="Atari environment id (default %(default)s)")
+    parser.add_argument("--env", default=None,
+                        help=f"Atari environment id (default: the game the model's card names, else {ENV_ID})")
     parser.add_argument("--epsilon", type=bot_common.probability, default=EVAL_EPSILON,
                         help="probability of a random action at each step (default %(default)s)")
     parser.add_argument("--max-steps", type=bot_common.positive_int, default=None,
@@ -226,10 +258,25 @@ def show_screen(network, screen):
     return network
 
 
-def prepare_play(args):
-    """Seeding, threads, the device, the arithmetic (args.bf16) and the environment id of the play
+def choose_game(args, model_paths):
+    """args.env: --env where given, else the game the models' cards name (SpaceInvaders-v0 where a
+    card names none). A model played on another game than its card's is said so on stderr."""
+    games = {path: atari_model.read_card(path).get("env", ENV_ID) for path in model_paths}
+    if args.env is None:
+        if len(set(games.values())) > 1:
+            raise bot_common.UserError(f"the models were trained on different games ({', '.join(sorted(set(games.values())))}):"
+                                       " pick the one to play with --env")
+        args.env = next(iter(games.values()), ENV_ID)
+    for path, game in games.items():
+        if game != args.env:
+            print(f"note: {path} was trained on {game}; it plays {args.env}, as --env asks", file=sys.stderr)
+
+
+def prepare_play(args, model_paths=()):
+    """Seeding, threads, the device, the arithmetic (args.bf16) and the game (choose_game) of the play
     options; returns the device. Raises UserError for an unknown environment, a missing GPU or
     --precision bf16 on hardware without it."""
+    choose_game(args, model_paths)
     bot_common.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
     device = atari_model.pick_device(args.device)
@@ -253,6 +300,11 @@ def open_progress(args, model_paths, device):
     if progress is not None and progress.going_on_line():
         print(progress.going_on_line(), file=sys.stderr)
     return progress
+
+
+def interrupted():
+    bot_common.fail("interrupted: the games so far are not kept (--progress-file PATH keeps them, to go on from)",
+                    code=130)
 
 
 def stopped(args):
@@ -288,13 +340,21 @@ def parse_args(argv):
         parser.error("--show-values draws on the video: give --record PATH too")
     if args.save_score and args.screen != "model":
         parser.error("--save-score records the model's score as it plays by default: leave out --screen")
+    if args.save_score and args.max_steps is not None:
+        parser.error("--save-score records the score of whole games: leave out --max-steps")
     return args
 
 
 def main(argv=None):
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C is Python's again
     args = parse_args(argv)
     try:
-        device = prepare_play(args)
+        atari_model.check_model_file(args.model)
+        device = prepare_play(args, [args.model])
+        own_game = atari_model.read_card(args.model).get("env", ENV_ID)
+        if args.save_score and args.env != own_game:  # the card's score is of its own game
+            raise bot_common.UserError(f"--save-score records the model's score on {own_game}, its own game: "
+                                       f"leave out --env {args.env}")
         network = show_screen(atari_model.load_model(args.model, device), args.screen)
         progress = open_progress(args, [args.model], device)
         start = time.perf_counter()
@@ -308,6 +368,8 @@ def main(argv=None):
                 progress=progress))
     except progress_file.Stopped:
         stopped(args)
+    except KeyboardInterrupt:  # without a progress file: nothing is kept
+        interrupted()
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     seconds = time.perf_counter() - start if progress is None else progress.seconds()

@@ -49,7 +49,7 @@ N_STEP = 3  # steps of real reward before bootstrapping from the target network
 TARGET_UPDATE = 1000  # gradient updates between copies of the online network into the target
 DOUBLE_Q = "off"  # "on": the online network picks the next action a*, the target network values it
 HEAD = "qr"  # "qr": N quantiles at fixed fractions (QR-DQN); "iqn": at sampled fractions (IQN)
-TORSO = "nature"  # the convolutions: "nature" (3 layers) or "impala" (15, residual; about 9x the cost)
+TORSO = "nature"  # the convolutions: "nature" (3 layers), "impala" (15, residual; about 9x the cost) or "impala-half"
 N_QUANTILES = 50  # qr: quantiles of the return per action
 N_TAUS, N_TARGET_TAUS = 8, 8  # iqn: fractions drawn per update for the online (N) and target (N') quantiles
 N_ACT_TAUS = 32  # iqn: evenly spaced fractions whose quantiles' mean is Q(s, a) when acting (K)
@@ -69,7 +69,7 @@ EVAL_MAX_STEPS = None  # agent steps after which an evaluation game is cut short
 LOG_EVERY = 10_000  # environment steps between rows of train_log.csv
 CHECKPOINT_MINUTES = 5.0  # minutes between checkpoints
 OUT_DIR = "models"
-MODEL_NAME = "SpaceInvaders-v0"  # the best model is written as OUT_DIR/MODEL_NAME.safetensors
+MODEL_NAME = None  # the best model is written as OUT_DIR/MODEL_NAME.safetensors (None: the game's id)
 
 
 # --- 1. the networks (atari_model.py) -------------------------------------------------------------

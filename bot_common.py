@@ -70,6 +70,27 @@ def why(error):
     return (quoted.group(1) if quoted else text)[:80]
 
 
+def check_output(path, option):
+    """Refuse, before any work, an output file whose folder is missing or a path that is a folder."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise UserError(f"{option} {path} is a folder: give a file name in it")
+    if not os.path.isdir(folder):
+        raise UserError(f"{option} {path}: the folder {folder} does not exist; create it first")
+
+
+def write_figure(fig, png):
+    """Save a matplotlib figure as a PNG file atomically, and close it; UserError where the disk refuses."""
+    import matplotlib.pyplot as plt
+
+    try:
+        atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    except OSError as error:
+        raise UserError(f"{png} could not be written ({why(error)})") from None
+    finally:
+        plt.close(fig)
+
+
 def atomic_write_text(path, text):
     """Write `text` to `path` atomically (atomic_write)."""
     def write(tmp):
@@ -239,6 +260,16 @@ def quit_quietly_when_output_closes():
     silently, as other command-line tools do, instead of with a BrokenPipeError traceback."""
     if hasattr(signal, "SIGPIPE"):  # not on Windows, where there is no such signal
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+
+
+def stop_quietly_while_loading():
+    """Until a script's main() begins, end a Ctrl-C in one line (exit 130), not in a traceback from
+    whatever library was loading (torch takes a second or two); main() gives Ctrl-C back to Python."""
+    def stop(signum, frame):
+        print("error: interrupted while loading, before anything began", file=sys.stderr)
+        raise SystemExit(130)
+
+    signal.signal(signal.SIGINT, stop)
 
 
 def fail(message, code=1):

@@ -194,16 +194,14 @@ def test_bad_options(run_here):
 
 
 def test_save_score_writes_the_card(run_here, tmp_path):
-    import shutil
-
     model = tmp_path / "m.safetensors"
-    shutil.copy(SHIPPED, model)
-    shutil.copy(atari_model.card_path(SHIPPED), atari_model.card_path(str(model)))
-    result = run_here("bot_6_dqn.py", "--model", model, "--episodes", 2, "--max-steps", 50, "--save-score")
+    torch.manual_seed(0)  # an untrained network: whole games in seconds, a card of its own to write
+    atari_model.save_model(atari_model.QNetwork(6, 5), str(model), {"env": "SpaceInvaders-v0"})
+    result = run_here("bot_6_dqn.py", "--model", model, "--episodes", 2, "--epsilon", 0.5, "--save-score")
     scores, _ = play_lines(result, 2)
     score = atari_model.read_card(str(model))["score"]
     assert score["games"] == 2 and score["mean"] == pytest.approx(np.mean(scores))
-    assert score["env"] == "SpaceInvaders-v0" and score["epsilon"] == 0.01
+    assert score["env"] == "SpaceInvaders-v0" and score["epsilon"] == 0.5
     assert score["arithmetic"] == SPEED.match(result.stdout.splitlines()[-1]).group(2)  # as the games were played
 
 
@@ -216,7 +214,8 @@ def test_cuda_without_gpu(run_here):
             "error: --device cuda was asked for, but torch sees no CUDA GPU"
 
 
-LEADS = re.compile(r"^  1\. leads (\d+)\. by (-?\d+\.\d) ± (\d+\.\d): -?(?:\d+\.\d|inf) standard errors of the difference$")
+LEADS = re.compile(r"^  1\. leads (\d+)\. by (-?\d+\.\d)(?: ± (\d+\.\d): -?\d+\.\d standard errors of the difference|"
+                   r": every game of each scored alike, so there is no standard error to weigh it by)$")
 RANKED = re.compile(r"^ *(\d+)\. +(\d+\.\d) ± +\d+\.\d  \(std \d+\.\d, min \d+, max \d+\)  (\S+)$")
 
 
@@ -241,7 +240,7 @@ def test_compare_ranks_the_candidates(run_here, tmp_path):
     leads = [LEADS.match(line).groups() for line in lines[7:]]
     assert [place for place, _, _ in leads] == ["2", "3"]
     first, last = float(ranking[0][1]), float(ranking[2][1])
-    assert abs(float(leads[1][1]) - (first - last)) < 0.11 and float(leads[1][2]) >= 0
+    assert abs(float(leads[1][1]) - (first - last)) < 0.11 and float(leads[1][2] or 0) >= 0
     assert float(leads[0][1]) == 0.0  # the shipped network and its copy tie
 
 
@@ -249,17 +248,29 @@ def test_lead_over_another_network_in_standard_errors():
     """The gap between two means and its standard error, as the shipped network's choice used them."""
     difference, se, ratio = bot_6_compare.lead({"mean": 1545.3, "se": 61.9}, {"mean": 1489.5, "se": 52.0})
     assert round(difference, 1) == 55.8 and round(se, 1) == 80.8 and round(ratio, 2) == 0.69
-    assert bot_6_compare.lead({"mean": 5.0, "se": 0.0}, {"mean": 5.0, "se": 0.0})[2] == 0.0
-    assert bot_6_compare.lead({"mean": 9.0, "se": 0.0}, {"mean": 5.0, "se": 0.0})[2] == float("inf")
+    tie = bot_6_compare.lead_line(2, {"mean": 9.0, "se": 0.0}, {"mean": 5.0, "se": 0.0})
+    assert bot_6_compare.lead({"mean": 9.0, "se": 0.0}, {"mean": 5.0, "se": 0.0})[2] is None  # no inf
+    assert tie == "  1. leads 2. by 4.0: every game of each scored alike, so there is no standard error to weigh it by"
 
 
 def test_compare_checks_every_file_first(run_here, tmp_path):
     broken = tmp_path / "broken.safetensors"
     broken.write_bytes(b"not a model")
-    result = run_here("bot_6_compare.py", SHIPPED, broken, "--episodes", 1, "--threads", 1)
+    result = run_here("bot_6_compare.py", SHIPPED, broken, "--episodes", 2, "--threads", 1)
     assert result.returncode == 1 and result.stdout == ""  # no game played before the error
     assert result.stderr.strip().splitlines() == [result.stderr.strip()] and "broken.safetensors" in result.stderr
     assert "Traceback" not in result.stderr
+    folder = tmp_path / "evaluated"
+    folder.mkdir()
+    for path, message in ((tmp_path / "missing.safetensors", "not found: train one"), (folder, "is a folder"),
+                          (folder / "step-*.safetensors", "not found (no file matched the pattern)")):
+        for progress in ([], ["--progress-file", tmp_path / "games.safetensors"]):
+            result = run_here("bot_6_compare.py", SHIPPED, path, "--episodes", 2, "--threads", 1, *progress)
+            assert result.returncode == 1 and result.stdout == "" and "Traceback" not in result.stderr
+            assert result.stderr.strip() == f"error: model file {path} {message}" or \
+                result.stderr.strip().startswith(f"error: model file {path} {message}")
+    one_game = run_here("bot_6_compare.py", SHIPPED, "--episodes", 1)
+    assert one_game.returncode == 2 and "at least 2 games" in one_game.stderr.strip().splitlines()[-1]
 
 
 def test_first_format_models_still_load(tmp_path):
@@ -441,3 +452,76 @@ def test_bf16_play_chooses_the_float32_actions_on_real_screens():
     rounded = bot_6_dqn.predict_quantiles(network, states, bf16=True).mean(dim=2)
     assert (rounded - exact).abs().max() < 0.05
     assert (rounded.argmax(1) == exact.argmax(1)).float().mean() > 0.9
+
+
+@pytest.mark.parametrize("extension", [".gif", ".avi", ".mp4"])
+def test_a_video_the_disk_cannot_hold_is_refused_and_the_older_one_kept(tmp_path, extension):
+    """A full disk, as a limit on the size of the files the process writes (RLIMIT_FSIZE): OpenCV's
+    writers fail without a word, so the video is read back before it takes the name."""
+    import resource
+    import signal
+    import subprocess
+    import sys
+
+    video = tmp_path / f"game{extension}"
+    video.write_bytes(b"an older video")
+
+    def full_disk():  # files stop growing at 4 KB; the write then fails instead of killing the process
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.RLIM_INFINITY))
+
+    refused = subprocess.run([sys.executable, "bot_6_dqn.py", "--episodes", "1", "--max-steps", "40", "--threads",
+                              "1", "--record", str(video)], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                             preexec_fn=full_disk, errors="replace")
+    assert refused.returncode == 1 and "Traceback" not in refused.stderr, refused.stderr
+    last = refused.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: --record {video} could not be written") and "written to" not in refused.stderr
+    assert video.read_bytes() == b"an older video"
+    assert [p.name for p in tmp_path.iterdir()] == [video.name]  # no temporary file left behind
+
+
+@pytest.mark.parametrize("after", [0.8, 6.0])
+def test_ctrl_c_ends_play_in_one_line(tmp_path, after):
+    """Ctrl-C while torch loads, or during the games without a progress file: one line, exit 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    process = subprocess.Popen([sys.executable, "bot_6_dqn.py", "--episodes", "2", "--threads", "1"], cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(after)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130 and "Traceback" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1] in (
+        "error: interrupted while loading, before anything began",
+        "error: interrupted: the games so far are not kept (--progress-file PATH keeps them, to go on from)")
+
+
+def test_save_score_refuses_capped_games_and_another_game(run_here, tmp_path):
+    capped = run_here("bot_6_dqn.py", "--max-steps", 100, "--save-score")
+    assert capped.returncode == 2 and "whole games: leave out --max-steps" in capped.stderr.strip().splitlines()[-1]
+    other = run_here("bot_6_dqn.py", "--env", "Pong-v0", "--save-score", "--episodes", 1)
+    assert other.returncode == 1 and other.stdout == ""
+    assert other.stderr.strip().splitlines()[-1] == ("error: --save-score records the model's score on "
+                                                     "SpaceInvaders-v0, its own game: leave out --env Pong-v0")
+
+
+def test_a_model_plays_the_game_its_card_names(run_here, tmp_path):
+    """A network trained on Breakout plays Breakout without --env; --env another game says so."""
+    torch.manual_seed(0)
+    breakout = str(tmp_path / "Breakout-v0.safetensors")
+    atari_model.save_model(atari_model.QNetwork(4, 5), breakout, {"env": "Breakout-v0"})
+    played = run_here("bot_6_dqn.py", "--model", breakout, "--episodes", 1, "--max-steps", 30)
+    assert played.returncode == 0, played.stderr
+    assert "note:" not in played.stderr and len(play_lines(played, 1)[0]) == 1
+    other = run_here("bot_6_dqn.py", "--model", breakout, "--env", "SpaceInvaders-v0", "--episodes", 1)
+    assert other.returncode == 1
+    assert f"note: {breakout} was trained on Breakout-v0; it plays SpaceInvaders-v0, as --env asks" in other.stderr
+    assert other.stderr.strip().splitlines()[-1] == ("error: the model has 4 actions but SpaceInvaders-v0 has 6: "
+                                                     "pick its own --env")
+    mixed = run_here("bot_6_compare.py", breakout, SHIPPED, "--episodes", 2)
+    assert mixed.returncode == 1 and mixed.stderr.strip().splitlines()[-1] == (
+        "error: the models were trained on different games (Breakout-v0, SpaceInvaders-v0): pick the one to play "
+        "with --env")

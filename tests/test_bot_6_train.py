@@ -251,7 +251,8 @@ def test_resume_keeps_the_run_options():
     options.restore(args, state)
     assert (args.eval_games, args.learning_rate, args.gamma) == (8, 0.001, 0.9)
     assert args.eval_every == bot_6_train.EVAL_EVERY
-    assert args.model_name == bot_6_train.MODEL_NAME
+    assert args.model_name == "SpaceInvaders-v0"  # named after the run's game
+    assert bot_6_train.parse_args(["--env", "Breakout-v0"]).model_name == "Breakout-v0"
 
 
 def test_impala_torso_trains_resumes_and_plays(run_here, tmp_path):

@@ -99,3 +99,32 @@ def test_every_fixed_option_is_a_run_option_and_none_is_adjustable():
     assert set(options.FIXED) | set(options.ADJUSTABLE) | set(options.SCHEDULED) == set(options.RUN_OPTIONS)
     assert {"head", "torso", "num_envs", "buffer_size", "seed", "env"} <= set(options.FIXED)
     assert bot_6_train.parse_args(["--moment-updates", "7"]).moment_updates == 7
+
+
+def test_a_buffer_larger_than_an_address_space_limit_is_refused_at_the_start(tmp_path):
+    """Under `ulimit -v` (RLIMIT_AS) numpy's allocation itself would fail with a traceback: the
+    limit counts as memory that is not available."""
+    import resource
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    limit = 5 * 2**30  # room for torch and the games, not for 6.6 GiB of replay
+
+    def limited():
+        resource.setrlimit(resource.RLIMIT_AS, (limit, resource.getrlimit(resource.RLIMIT_AS)[1]))
+
+    refused = subprocess.run([sys.executable, "bot_6_train.py", "--out", str(tmp_path / "run"), "--buffer-size",
+                              "1000000"], cwd=ROOT, capture_output=True, text=True, timeout=120, preexec_fn=limited)
+    assert refused.returncode == 1 and "Traceback" not in refused.stderr, refused.stderr
+    line = refused.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: --buffer-size 1000000: the replay buffer needs 6.6 GiB of memory once full")
+    assert "use --buffer-size" in line
+
+
+def test_export_without_a_run_speaks_of_export(run_here, tmp_path):
+    refused = run_here("bot_6_train.py", "--out", tmp_path / "missing", "--export")
+    assert refused.returncode == 1 and "--resume" not in refused.stderr
+    assert last_line(refused) == (f"error: --export: no checkpoint at {tmp_path / 'missing' / 'checkpoint.safetensors'}; "
+                                  "train there first")

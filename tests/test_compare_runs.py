@@ -100,3 +100,40 @@ def test_dopamine_without_the_curve_asked_for_is_a_one_line_error(tmp_path, caps
 def test_the_committed_table_holds_dopamine_s_iqn_on_impala():
     curve = dopamine.read_published(dopamine.PUBLISHED, "IQN", "impala")
     assert sorted(curve) == list(range(1, 201)) and curve[40][0] == pytest.approx(14990.8)
+
+
+def test_the_run_tools_refuse_what_they_cannot_read_or_write_in_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import bot_common
+
+    published = tmp_path / "dopamine.csv"
+    published.write_text(PUBLISHED)
+    write_log(tmp_path / "run", [(1_000_000, 0.2, 2, 100), (2_000_000, 0.4, 6, 300)])
+    run = str(tmp_path / "run")
+
+    def refused(tool, args):
+        with pytest.raises(SystemExit) as exit_:
+            tool.main(args)
+        out, err = capsys.readouterr()
+        assert exit_.value.code == 1 and len(err.strip().splitlines()) == 1 and err.startswith("error: ")
+        return out, err
+
+    (tmp_path / "binary.csv").write_bytes(bytes(range(256)) * 4)
+    _, err = refused(dopamine, [run, "--published", str(tmp_path / "binary.csv")])
+    assert "is not a table of Dopamine's curves" in err
+    for tool, extra in ((compare_runs, []), (dopamine, ["--published", str(published)])):
+        out, err = refused(tool, [run, *extra, "--png", str(tmp_path / "missing" / "x.png")])
+        assert out == "" and "does not exist; create it first" in err  # before the tables
+
+        def read_only(path, write, before_replace=None):
+            raise OSError(errno.EROFS, "Read-only file system")
+
+        with monkeypatch.context() as patch:  # root writes past permissions: a read-only disk, as its error
+            patch.setattr(bot_common, "atomic_write", read_only)
+            _, err = refused(tool, [run, *extra, "--png", str(tmp_path / "x.png")])
+        assert err.strip() == f"error: {tmp_path / 'x.png'} could not be written (Read-only file system)"
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "train_log.csv").write_text("step,frames\n1,2\nx,3\n")
+    _, err = refused(compare_runs, [str(tmp_path / "foreign")])
+    assert err.strip().endswith("mend or delete that line, then compare again")

@@ -1,10 +1,12 @@
 """--progress-file: long plays of bot_6 stop and go on to the games an unbroken run plays."""
 
+import json
 import os
 import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -61,7 +63,7 @@ def test_a_stopped_play_goes_on_to_the_games_of_an_unbroken_one(untrained, tmp_p
     with pytest.raises(bot_common.UserError, match="its seed differ"):
         progress_file.ProgressFile(path, {"seed": 4})
     (tmp_path / "junk.safetensors").write_bytes(b"not safetensors")
-    with pytest.raises(bot_common.UserError, match="cannot be read"):
+    with pytest.raises(bot_common.UserError, match="is not a file of games in progress"):
         progress_file.ProgressFile(str(tmp_path / "junk.safetensors"), identity)
 
 
@@ -124,3 +126,125 @@ def test_kill_keeps_the_games_and_compare_goes_on(untrained, tmp_path):
     lines, unbroken_lines = resumed.stdout.splitlines(), unbroken.stdout.splitlines()
     assert len(lines) == 6 and lines[:2] + lines[3:] == unbroken_lines[:2] + unbroken_lines[3:]  # all but the time
     assert not os.path.exists(path)
+
+
+def unbroken_course(seed, steps):
+    """A game of SpaceInvaders-v0 with seeded random actions: before each step, its emulator's
+    state (the generator included), its frame-skip generator and the action its emulator holds."""
+    env = atari_model.make_env("SpaceInvaders-v0", "average", disable_env_checker=True)
+    bot_common.seed_env(env, seed)
+    actions = np.random.default_rng(seed).integers(env.action_space.n, size=steps)
+    course, last_step = [], None
+    for action in actions:
+        course.append((env.unwrapped.ale.cloneState(include_rng=True).serialize(),
+                       env.unwrapped.np_random.bit_generator.state, progress_file.held_action(env, last_step)))
+        before = env.unwrapped.ale.getEpisodeFrameNumber()
+        env.step(int(action))
+        last_step = [int(action), env.unwrapped.ale.getEpisodeFrameNumber() - before]
+    env.close()
+    return actions, course
+
+
+def diverging_stops(actions, course, hold, after=8):
+    """The stop points (before step t) where an emulator restored from the course, holding its held
+    action if `hold`, goes on other than the unbroken game within `after` steps."""
+    from ale_py import ALEState
+
+    env = atari_model.make_env("SpaceInvaders-v0", "average", disable_env_checker=True)
+    bot_common.seed_env(env, 0)
+    diverged, stops = [], [t for t in range(1, len(actions) - after) if course[t][2] is not None]
+    for t in stops:
+        state, frame_skips, held = course[t]
+        if hold:
+            progress_file.hold_action(env, held)
+        env.unwrapped.ale.restoreState(ALEState(state))
+        env.unwrapped.np_random.bit_generator.state = frame_skips
+        for k in range(t, t + after):
+            env.step(int(actions[k]))
+            if env.unwrapped.ale.cloneState(include_rng=True).serialize() != course[k + 1][0]:
+                diverged.append(t)
+                break
+    env.close()
+    return stops, diverged
+
+
+def test_a_restored_emulator_holds_the_sticky_action_of_the_unbroken_game():
+    """ALE's cloneState leaves out the action a sticky frame repeats; a restore that does not put it
+    back goes on other than the unbroken game at some stops. Checked at every step of 400 where the
+    held action is known (about 97% of them)."""
+    actions, course = unbroken_course(seed=11, steps=400)
+    stops, diverged = diverging_stops(actions, course, hold=True)
+    assert len(stops) > 0.9 * 390 and diverged == []
+    _, without_holding = diverging_stops(actions, course, hold=False)
+    assert len(without_holding) > 5  # the test can tell: without it, games part ways
+
+
+def stopped_file(network, path, identity, games):
+    with pytest.raises(progress_file.Stopped):
+        bot_6_dqn.play(network, **games, progress=stop_at(progress_file.ProgressFile(path, identity), 40))
+
+
+def test_what_is_not_a_progress_file_is_refused_without_asking_to_delete_it(untrained, tmp_path):
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    for path, message in ((os.devnull, "is not a file: give the path of a new file"),
+                          (str(folder), "is not a file: give the path of a new file"),
+                          (untrained, "is not a file of games in progress (no bot6-games-in-progress-v2")):
+        with pytest.raises(bot_common.UserError) as refused:
+            progress_file.ProgressFile(path, {"seed": 1})
+        assert message in str(refused.value) and "delete" not in str(refused.value)
+    assert os.path.exists(untrained) and folder.is_dir()
+
+
+def test_a_damaged_progress_file_is_refused_in_one_line(untrained, tmp_path):
+    from safetensors.numpy import save_file
+    from safetensors import safe_open
+
+    network, path, identity = atari_model.load_model(untrained), str(tmp_path / "games.safetensors"), {"seed": 3}
+    games = dict(episodes=2, seed=3, epsilon=0.5, max_steps=100)
+    stopped_file(network, path, identity, games)
+    with safe_open(path, framework="np") as f:
+        metadata, arrays = f.metadata(), {key: f.get_tensor(key) for key in f.keys()}
+    play = json.loads(metadata["play"])
+    del play["held_actions"]
+    save_file(arrays, path, metadata=dict(metadata, play=json.dumps(play)))
+    with pytest.raises(bot_common.UserError, match=r"is damaged \(it lacks held_actions\): delete it"):
+        progress_file.ProgressFile(path, identity)
+
+    os.remove(path)
+    stopped_file(network, path, identity, games)  # a whole file again, then one emulator's state is garbage
+    with safe_open(path, framework="np") as f:
+        metadata, arrays = f.metadata(), {key: f.get_tensor(key) for key in f.keys()}
+    arrays["emulator.1"] = np.zeros(100, dtype=np.uint8)
+    save_file(arrays, path, metadata=metadata)
+    with pytest.raises(bot_common.UserError, match="game 1's emulator state cannot be restored"):
+        bot_6_dqn.play(network, **games, progress=progress_file.ProgressFile(path, identity))
+
+
+def test_a_progress_file_that_cannot_be_written_again_is_refused_before_the_games(untrained, tmp_path, monkeypatch):
+    import errno
+
+    from safetensors import SafetensorError
+
+    network, path, identity = atari_model.load_model(untrained), str(tmp_path / "games.safetensors"), {"seed": 3}
+    games = dict(episodes=2, seed=3, epsilon=0.5, max_steps=100)
+    stopped_file(network, path, identity, games)
+    before = open(path, "rb").read()
+
+    def read_only(*args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    with monkeypatch.context() as patch:  # a read-only folder: found when the file is opened
+        patch.setattr(progress_file.tempfile, "mkstemp", read_only)
+        with pytest.raises(bot_common.UserError, match=r"cannot be written again \(Read-only file system\)"):
+            progress_file.ProgressFile(path, identity)
+
+    def full_disk(*args, **kwargs):  # safetensors reports the disk's error in its own exception
+        raise SafetensorError('Error while serializing: IoError(Os { code: 28, kind: StorageFull, '
+                              'message: "No space left on device" })')
+
+    progress = progress_file.ProgressFile(path, identity)
+    monkeypatch.setattr("safetensors.numpy.save_file", full_disk)
+    with pytest.raises(bot_common.UserError, match=r"could not be written \(No space left on device\); the file"):
+        bot_6_dqn.play(network, **games, progress=stop_at(progress, 10))
+    assert open(path, "rb").read() == before  # the file there before is whole

@@ -103,19 +103,20 @@ def keep_previous(out):
     bot_common.atomic_write(previous, link)
 
 
-def load(out):
+def load(out, asked_by="--resume"):
     """The state of the run in `out`: {options, progress, online, target (None: copy the online),
     adam: {parameter name: {step, exp_avg, exp_avg_sq}} ({} where the file keeps no moments),
-    rng_numpy, rng_python, rng_torch}.
+    rng_numpy, rng_python, rng_torch}. asked_by: the option that needs it, as messages name it.
     Raises UserError for a missing or unreadable file."""
     path = path_in(out)
     if not os.path.isfile(path):
-        raise bot_common.UserError(f"--resume: no checkpoint at {path}; start a run without --resume first")
+        then = "start a run without --resume first" if asked_by == "--resume" else "train there first"
+        raise bot_common.UserError(f"{asked_by}: no checkpoint at {path}; {then}")
     try:
         state = read_legacy(path) if path.endswith(".pt") else read(path)
     except Exception as error:  # safetensors and torch raise many kinds for a damaged file
         why = str(error).splitlines()[0][:80] if str(error) else type(error).__name__
-        raise bot_common.UserError(f"--resume: {path} is not a readable checkpoint ({why}); "
+        raise bot_common.UserError(f"{asked_by}: {path} is not a readable checkpoint ({why}); "
                                    f"{fallback(out)}") from None
     for key, value in options.OLD_CHECKPOINT_OPTIONS.items():
         state["options"].setdefault(key, value)

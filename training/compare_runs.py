@@ -24,7 +24,7 @@ def read_run(folder):
     path = logs.train_log(folder)
     if not os.path.exists(path):
         raise bot_common.UserError(f"{folder} holds no {os.path.basename(path)}: not a training run's folder")
-    rows = logs.read_rows(path)
+    rows = logs.read_rows(path, then="compare again")
     try:
         games = np.diff([0] + [int(r["games"]) for r in rows])
         scored = [(float(r["frames"]), float(r["hours"]), n, float(r["score_mean"]))
@@ -81,8 +81,7 @@ def plot(runs, png, smooth_rows=20):
         ax.legend(loc="upper left", fontsize=8)
     by_frames.set_ylabel(f"training-game score (mean over {smooth_rows} log rows)")
     fig.tight_layout()
-    bot_common.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
-    plt.close(fig)
+    bot_common.write_figure(fig, png)
 
 
 def main(argv=None):
@@ -95,6 +94,8 @@ def main(argv=None):
     parser.add_argument("--png", help="also draw the runs' curves into this PNG file")
     args = parser.parse_args(argv)
     try:
+        if args.png:  # before the tables: a figure that cannot be written is known now
+            bot_common.check_output(args.png, "--png")
         runs = {os.path.basename(os.path.normpath(folder)): read_run(folder) for folder in args.runs}
         if not all(len(run) for run in runs.values()):
             raise bot_common.UserError("a run has no scored rows yet: " +

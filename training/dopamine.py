@@ -28,8 +28,11 @@ def read_published(path, agent, torso):
     """{frames in millions at the iteration's end: (mean, lowest seed, highest seed)} of one agent."""
     if not os.path.exists(path):
         raise bot_common.UserError(f"{path} does not exist: give Dopamine's curves with --published")
-    with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(line for line in f if not line.startswith("#"))]
+    try:
+        with open(path, newline="") as f:
+            rows = [r for r in csv.DictReader(line for line in f if not line.startswith("#"))]
+    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        raise bot_common.UserError(f"{path} is not a table of Dopamine's curves ({bot_common.why(error)})") from None
     try:
         curve = {int(r["frames_m"]): (float(r["mean"]), float(r["min_seed"]), float(r["max_seed"]))
                  for r in rows if r["agent"] == agent and r["torso"] == torso}
@@ -77,8 +80,7 @@ def plot(points, png, name, label):
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    bot_common.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
-    plt.close(fig)
+    bot_common.write_figure(fig, png)
 
 
 def main(argv=None):
@@ -92,6 +94,8 @@ def main(argv=None):
     parser.add_argument("--png", help="also draw both curves into this PNG file")
     args = parser.parse_args(argv)
     try:
+        if args.png:  # before the tables: a figure that cannot be written is known now
+            bot_common.check_output(args.png, "--png")
         curve = read_published(args.published, args.agent, args.torso)
         run = compare_runs.read_run(args.run)
         points = beside(run, curve)

@@ -50,9 +50,9 @@ def start_logs(out, step, schedules):
         bot_common.atomic_write(path, write)
 
 
-def read_rows(path):
+def read_rows(path, then="resume"):
     """The rows of a log, each with a whole-number step; UserError naming the first row that is not
-    one (the file is left as it is, to be mended by hand)."""
+    one (the file is left as it is, to be mended by hand, and `then` says what to do next)."""
     try:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
@@ -63,7 +63,7 @@ def read_rows(path):
             int(row["step"])
         except (KeyError, TypeError, ValueError):
             raise bot_common.UserError(f"{path}, line {number}: not a log row of bot_6_train.py; mend or delete "
-                                       "that line, then resume") from None
+                                       f"that line, then {then}") from None
     return rows
 
 
@@ -181,5 +181,4 @@ def plot_curve(train_csv, eval_csv, png, title):
     by_hours.set_xlabel("training hours")
     fig.suptitle(title)
     fig.tight_layout()
-    bot_common.atomic_write(png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
-    plt.close(fig)
+    bot_common.write_figure(fig, png)

@@ -138,7 +138,7 @@ def export_last(args, build_network):
     """Write the checkpoint's online network as OUT/last.safetensors (with its card); return the path.
     build_network(args, n_actions): the trainer's network for the run's options. Where no update
     came after the last evaluation, the network is the one evaluated, and the card gives its score."""
-    state = checkpoint.load(args.out)
+    state = checkpoint.load(args.out, asked_by="--export")
     options.restore(args, state, renew=False)  # the card tells how the checkpoint was trained
     network = build_network(args, int(state["online"]["head.bias"].numel()) // outputs_per_action(args))
     network.load_state_dict(state["online"])

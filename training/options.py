@@ -86,8 +86,9 @@ def add_learning_options(parser, hp):
         help="what the network sees of each step: the average of the last two emulator frames, or the "
              "last one (scheduled)")
     add("--model-name", default=hp.MODEL_NAME,
-        help="file name (without .safetensors) of the best model; may be given anew on --resume, the "
-             "new file then written by the first evaluation and by every one that beats the run's best")
+        help="file name (without .safetensors) of the best model (default: the game's id, as "
+             "SpaceInvaders-v0); may be given anew on --resume, the new file then written by the first "
+             "evaluation and by every one that beats the run's best")
     add("--num-envs", type=pos, default=hp.NUM_ENVS, help="games played side by side")
     add("--buffer-size", type=pos, default=hp.BUFFER_SIZE, help="replay buffer size in transitions")
     add("--batch-size", type=pos, default=hp.BATCH_SIZE, help="transitions per gradient update")
@@ -154,6 +155,8 @@ def parse_args(argv, hp):
         value = getattr(args, key)
         args.schedules[key] = [[0, value]] if key in args.explicit or not isinstance(value, list) else value
         setattr(args, key, args.schedules[key][0][1])
+    if args.model_name is None:  # the best network is named after its game (a resume reads the run's own name)
+        args.model_name = args.env
     return args
 
 

@@ -56,8 +56,19 @@ def check_room(out, transitions, keep):
 
 def available_memory():
     """Bytes this process can still take: the system's available memory, or less under a cgroup
-    limit (a container's); None where neither can be read."""
+    limit (a container's) or a limit on its address space (`ulimit -v`, RLIMIT_AS); None where
+    none can be read."""
     limits = []
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+        if soft != resource.RLIM_INFINITY:
+            with open("/proc/self/statm") as f:  # the address space this process holds already
+                held = int(f.read().split()[0]) * resource.getpagesize()
+            limits.append(soft - held)
+    except (ImportError, OSError, ValueError):
+        pass
     try:
         with open("/proc/meminfo") as f:
             info = dict(line.split(":", 1) for line in f)
