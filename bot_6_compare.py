@@ -57,13 +57,14 @@ def result_line(result):
 
 
 def compare(paths, episodes, seed, env_id=bot_6_dqn.ENV_ID, epsilon=bot_6_dqn.EVAL_EPSILON, device="cpu",
-            max_steps=None, on_result=None, screen="model", bf16=False, progress=None):
+            max_steps=None, on_result=None, screen="model", bf16=False, progress=None, n_act_taus=None):
     """Play `episodes` games of every model in `paths`, each on the same seeds; return their
     summaries, best mean first. Every file is loaded (and checked) before any game is played.
     screen: "model" (each network sees the screen it was trained on) or a key of SCREENS; bf16:
     the forward passes in bf16 autocast. progress: a progress_file.ProgressFile to keep the games
-    in and go on from (the models it holds as played out are not played again)."""
-    networks = [bot_6_dqn.show_screen(atari_model.load_model(path, device), screen) for path in paths]
+    in and go on from (the models it holds as played out are not played again). n_act_taus: IQN
+    networks act on that many fractions (None: each its own)."""
+    networks = [bot_6_dqn.show_screen(atari_model.load_model(path, device), screen, n_act_taus) for path in paths]
     results = []
     for index, (path, network) in enumerate(zip(paths, networks)):
         scores, _ = progress_file.play_once(progress, index, lambda: bot_6_dqn.play(
@@ -102,7 +103,7 @@ def main(argv=None):
         with progress_file.stops_caught(progress):
             ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
                               on_result=lambda result: print(result_line(result), flush=True), screen=args.screen,
-                              bf16=args.bf16, progress=progress)
+                              bf16=args.bf16, progress=progress, n_act_taus=args.n_act_taus)
     except progress_file.Stopped:
         bot_6_dqn.stopped(args)
     except KeyboardInterrupt:  # without a progress file: nothing is kept

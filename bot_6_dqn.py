@@ -246,15 +246,23 @@ def add_play_options(parser):
                         help="arithmetic of the forward pass (default auto: bf16 where the hardware is fast "
                              "at it and two or more games run side by side; one game alone runs faster in "
                              "float32)")
+    parser.add_argument("--n-act-taus", type=bot_common.positive_int, default=None, metavar="K",
+                        help="IQN networks: Q(s, a) as the mean of the quantiles at K evenly spaced fractions "
+                             "(default: the network's own, 32 for the shipped one; fewer cost less)")
     parser.add_argument("--progress-file", metavar="PATH", default=None,
                         help="keep the games in progress in PATH (every 5 minutes, and on Ctrl-C or kill): "
                              "the same command run again goes on from them; removed when the games are done")
 
 
-def show_screen(network, screen):
-    """Let the network see `screen` (a key of SCREENS) instead of its own; "model" keeps its own."""
+def show_screen(network, screen, n_act_taus=None):
+    """Let the network see `screen` (a key of SCREENS) instead of its own ("model" keeps its own),
+    and an IQN network act on n_act_taus fractions (None keeps its own)."""
     if screen != "model":
         network.screen = screen
+    if n_act_taus is not None:
+        if network.head_kind != "iqn":
+            raise bot_common.UserError("--n-act-taus is for IQN networks: a QR-DQN network's quantiles are fixed")
+        network.n_act_taus = n_act_taus
     return network
 
 
@@ -291,7 +299,8 @@ def games_identity(args, model_paths, device):
     from the file must ask for the same games."""
     return {"models": [progress_file.file_digest(path) for path in model_paths], "env": args.env,
             "seed": args.seed, "episodes": args.episodes, "epsilon": args.epsilon, "max_steps": args.max_steps,
-            "screen": args.screen, "arithmetic": atari_model.arithmetic(args.bf16), "device": device.type}
+            "screen": args.screen, "n_act_taus": args.n_act_taus, "arithmetic": atari_model.arithmetic(args.bf16),
+            "device": device.type}
 
 
 def open_progress(args, model_paths, device):
@@ -338,8 +347,9 @@ def parse_args(argv):
         parser.error("--record keeps the video in memory, which a stop would lose: leave out --progress-file")
     if args.show_values and not args.record:
         parser.error("--show-values draws on the video: give --record PATH too")
-    if args.save_score and args.screen != "model":
-        parser.error("--save-score records the model's score as it plays by default: leave out --screen")
+    if args.save_score and (args.screen != "model" or args.n_act_taus is not None):
+        parser.error("--save-score records the model's score as it plays by default: leave out --screen and "
+                     "--n-act-taus")
     if args.save_score and args.max_steps is not None:
         parser.error("--save-score records the score of whole games: leave out --max-steps")
     return args
@@ -355,7 +365,7 @@ def main(argv=None):
         if args.save_score and args.env != own_game:  # the card's score is of its own game
             raise bot_common.UserError(f"--save-score records the model's score on {own_game}, its own game: "
                                        f"leave out --env {args.env}")
-        network = show_screen(atari_model.load_model(args.model, device), args.screen)
+        network = show_screen(atari_model.load_model(args.model, device), args.screen, args.n_act_taus)
         progress = open_progress(args, [args.model], device)
         start = time.perf_counter()
         if progress is not None:  # the games that ended before the stop, reported again

@@ -525,3 +525,15 @@ def test_a_model_plays_the_game_its_card_names(run_here, tmp_path):
     assert mixed.returncode == 1 and mixed.stderr.strip().splitlines()[-1] == (
         "error: the models were trained on different games (Breakout-v0, SpaceInvaders-v0): pick the one to play "
         "with --env")
+
+
+def test_fewer_acting_fractions_for_iqn_only(run_here, tmp_path):
+    """--n-act-taus K: an IQN network's Q(s, a) from K fractions; a QR-DQN network has none to change."""
+    network = bot_6_dqn.show_screen(atari_model.load_model(SHIPPED), "model", 8)
+    assert network.n_act_taus == 8 and network.quantiles(torch.zeros(2, 4, 84, 84, dtype=torch.uint8)).shape[2] == 8
+    played = run_here("bot_6_dqn.py", "--episodes", 1, "--max-steps", 40, "--n-act-taus", 8)
+    assert played.returncode == 0, played.stderr
+    qr = tmp_path / "qr.safetensors"
+    atari_model.save_model(atari_model.QNetwork(6, 5), str(qr), {"env": "SpaceInvaders-v0"})
+    refused = run_here("bot_6_dqn.py", "--model", qr, "--episodes", 1, "--n-act-taus", 8)
+    assert refused.returncode == 1 and "--n-act-taus is for IQN networks" in refused.stderr.strip().splitlines()[-1]
