@@ -225,8 +225,7 @@ class ReplayBuffer:
         """Uniform replay has no priorities to learn (prioritized replay wraps this buffer)."""
 
 
-# what a replay buffer hands the learner: the n-step transitions, their importance weights
-# (None: all alike) and where they are stored (games, slots), to update their priorities
+# what replay hands the learner: n-step transitions, importance weights (None: alike), where they lie
 Batch = collections.namedtuple("Batch", "states actions returns discounts next_states weights where")
 
 
@@ -300,34 +299,13 @@ class Learner:
         fitted to them with the quantile Huber loss. With prioritized replay each transition's
         loss is weighed by its importance weight, and becomes its new priority.
         """
-        if self.moments_missing:
-            self.estimate_moments(replay)
+        if self.moments_missing:  # a resume from a checkpoint that keeps none (training/checkpoint.py)
+            checkpoint.estimate_moments(self, replay)
         loss = self.gradient_step(replay)
         self.updates += 1
         if self.updates % self.args.target_update == 0:
             self.target.load_state_dict(self.online.state_dict())
         return loss
-
-    def estimate_moments(self, replay):
-        """Adam's moments, which the checkpoint leaves out, from MOMENT_UPDATES gradient steps at
-        learning rate 0: the weights stay as they are while, for each parameter,
-
-            m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2,
-
-        and Adam's bias correction (1 - b^t) turns the sums of these t steps into averages, so that
-        the first real update is scaled as it would have been without the stop."""
-        rates = [group["lr"] for group in self.optimizer.param_groups]
-        for group in self.optimizer.param_groups:
-            group["lr"] = 0.0
-        done = 0
-        while done < self.args.moment_updates and not self.stop_requested():  # minutes with the defaults
-            self.gradient_step(replay)
-            done += 1
-        for group, rate in zip(self.optimizer.param_groups, rates):
-            group["lr"] = rate
-        self.moments_missing = False
-        print(f"Adam's moments re-estimated from {done} batches at learning rate 0 (the checkpoint keeps none)",
-              file=sys.stderr, flush=True)
 
     def gradient_step(self, replay):
         """The loss of one replayed batch, and one step of Adam on it."""

@@ -624,3 +624,26 @@ def test_the_training_clock_leaves_out_pauses():
     counted = (float(out) - 1.0) * 3600
     assert elapsed > 2.5 and counted < elapsed - 1.5  # about 2 s of the pause left out
     assert counted > 0.3
+
+
+def test_the_trainer_stays_a_lesson_of_at_most_450_lines():
+    """bot_6_train.py reads top to bottom; what a learner need not read lives in training/."""
+    with open(os.path.join(ROOT, "bot_6_train.py")) as f:
+        assert len(f.read().splitlines()) <= 450
+
+
+def test_every_recipe_names_every_option_that_shapes_its_run():
+    """A recipe replays its run whatever the trainer's defaults become: it names each option of the
+    run but those of how the run is logged, named and resumed, and those its head does not use."""
+    import glob
+
+    not_shaping = {"model_name", "refill", "moment_updates", "log_every", "hours", "keep_replay"}
+    unused = {"qr": {"n_taus", "n_target_taus", "n_act_taus", "embedding_dim"}, "iqn": {"n_quantiles"}}
+    recipes = sorted(glob.glob(os.path.join(ROOT, "recipes", "*.json")))
+    assert len(recipes) >= 6
+    for path in recipes:
+        with open(path) as f:
+            named = json.load(f)["options"]
+        missing = set(options.RUN_OPTIONS) - not_shaping - unused[named["head"]] - set(named)
+        assert not missing, f"{os.path.basename(path)} leaves {sorted(missing)} to the defaults"
+        bot_6_train.parse_args(["--recipe", path])  # and the trainer reads it

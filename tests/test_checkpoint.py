@@ -48,7 +48,7 @@ def test_moments_are_re_estimated_at_learning_rate_zero():
     replay = OneBatch(returns=[1.0, -1.0, 0.5, 0.0], discounts=[0.0, 0.0, 0.5, 0.25])
     weights = {k: v.clone() for k, v in learner.online.state_dict().items()}
     learner.moments_missing, learner.updates = True, 5
-    learner.estimate_moments(replay)
+    checkpoint.estimate_moments(learner, replay)
     assert not learner.moments_missing and learner.updates == 5  # no update counted, no target copy
     assert all(torch.equal(v, weights[k]) for k, v in learner.online.state_dict().items())
     assert [group["lr"] for group in learner.optimizer.param_groups] == [args.learning_rate]

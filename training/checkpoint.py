@@ -7,7 +7,7 @@ JSON in its metadata. Two things are left out because a resume rebuilds them:
 * the target network: a resumed run starts it as a copy of the online network, as every
   TARGET_UPDATE updates do anyway;
 * Adam's two moments (as large as the network): a resume re-estimates them from --moment-updates
-  replayed batches at learning rate 0 before its first real update (bot_6_train.Learner). With
+  replayed batches at learning rate 0 before its first real update (`estimate_moments`). With
   beta2 = 0.999 the moments forget in about 1000 updates, so those batches give them back
   (models/TRAINING.md, section 6, measures the resume against one from the moments kept).
 
@@ -24,6 +24,7 @@ import json
 import os
 import random
 import shutil
+import sys
 import warnings
 
 import torch
@@ -251,3 +252,26 @@ def trained_so_far(progress):
     """How far the online network has learned: the progress at its last update (a checkpoint
     older than that entry gives its own step, frames and hours, true of one written while learning)."""
     return progress.get("trained") or {key: progress[key] for key in TRAINED_KEYS}
+
+
+def estimate_moments(learner, replay):
+    """Adam's moments, which the checkpoint leaves out, from --moment-updates gradient steps of the
+    learner at learning rate 0: the weights stay as they are while, for each parameter,
+
+        m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2,
+
+    and Adam's bias correction (1 - b^t) turns the sums of these t steps into averages, so that the
+    first real update is scaled as it would have been without the stop. Ctrl-C cuts it short."""
+    optimizer = learner.optimizer
+    rates = [group["lr"] for group in optimizer.param_groups]
+    for group in optimizer.param_groups:
+        group["lr"] = 0.0
+    done = 0
+    while done < learner.args.moment_updates and not learner.stop_requested():  # minutes with the defaults
+        learner.gradient_step(replay)
+        done += 1
+    for group, rate in zip(optimizer.param_groups, rates):
+        group["lr"] = rate
+    learner.moments_missing = False
+    print(f"Adam's moments re-estimated from {done} batches at learning rate 0 (the checkpoint keeps none)",
+          file=sys.stderr, flush=True)
