@@ -21,7 +21,6 @@ per step), with the preprocessing of atari_model.
 
 import collections
 import json
-import signal
 import sys
 
 import gymnasium as gym
@@ -48,6 +47,8 @@ GAMMA = 0.99  # discount factor
 N_STEP = 3  # steps of real reward before bootstrapping from the target network
 TARGET_UPDATE = 1000  # gradient updates between copies of the online network into the target
 DOUBLE_Q = "off"  # "on": the online network picks the next action a*, the target network values it
+MUNCHAUSEN = "off"  # "on": Munchausen's target (Vieillard et al. 2020), below in Learner.learn
+MUNCHAUSEN_ALPHA, MUNCHAUSEN_TAU = 0.9, 0.03  # munchausen: its bonus' scale; the policy's temperature
 HEAD = "qr"  # "qr": N quantiles at fixed fractions (QR-DQN); "iqn": at sampled fractions (IQN)
 TORSO = "nature"  # the convolutions: "nature" (3 layers), "impala" (15, residual; about 9x the cost) or "impala-half"
 N_QUANTILES = 50  # qr: quantiles of the return per action
@@ -135,9 +136,6 @@ class TrainingGames:
             self.stack.reset(e, frames[e])
         self.first = ended
         return ended_scores, frames_played
-
-    def close(self):
-        self.envs.close()
 
 
 # --- 3. the replay buffer: storing and sampling ---------------------------------------------------
@@ -230,9 +228,9 @@ Batch = collections.namedtuple("Batch", "states actions returns discounts next_s
 
 
 def make_replay(args, rng, kept_for=None):
-    """The buffer, drawing uniformly or (--replay prioritized) by priority: training/prioritized_replay.py.
-    kept_for: the progress of a resume with --keep-replay on, to read back the buffer its last stop
-    wrote (training/replay_file.py). Returns the buffer and how many transitions it holds."""
+    """The buffer, drawing uniformly or (--replay prioritized) by priority (training/prioritized_replay.py),
+    and how many transitions it holds: kept_for, the progress of a resume with --keep-replay on, reads
+    back the buffer of its last stop (training/replay_file.py)."""
     storage = ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
     kept = replay_file.load(args.out, storage, kept_for) if kept_for is not None else 0
     return prioritized_replay.drawing(storage, args), kept
@@ -295,9 +293,13 @@ class Learner:
         Target samples, from the target network at N' fractions tau'_j:
             y_j = G + g^n Z_tau'_j(s', a*),   a* = argmax_a' Q_target(s', a')
         (with --double-q on, a* = argmax_a' Q_online(s', a')), g^n = 0 where the n steps end the
-        game or a life. The online network's quantiles Z_tau_i(s, a) at N fractions tau_i are
-        fitted to them with the quantile Huber loss. With prioritized replay each transition's
-        loss is weighed by its importance weight, and becomes its new priority.
+        game or a life. With --munchausen on, the policy pi = softmax(Q_target / tau) gives instead
+
+            y_j = G + alpha tau max(log pi(a|s), -1) + g^n sum_a' pi(a'|s') (Z_tau'_j(s', a') - tau log pi(a'|s')).
+
+        The online network's quantiles Z_tau_i(s, a) at N fractions tau_i are fitted to them with
+        the quantile Huber loss. With prioritized replay each transition's loss is weighed by its
+        importance weight, and becomes its new priority.
         """
         if self.moments_missing:  # a resume from a checkpoint that keeps none (training/checkpoint.py)
             checkpoint.estimate_moments(self, replay)
@@ -317,7 +319,9 @@ class Learner:
             with torch.no_grad():
                 next_states = to(batch.next_states)
                 next_quantiles = self.target(next_states, self.target.fractions(size, self.args.n_target_taus)).float()
-                target = returns + discounts * of_action(next_quantiles, self.next_actions(next_states, next_quantiles))
+                target = returns + discounts * self.next_samples(next_states, next_quantiles)
+                if self.args.munchausen == "on":
+                    target = target + self.munchausen_bonus(to(batch.states), to(batch.actions))
             taus = self.online.fractions(size, self.args.n_taus)
             predicted = of_action(self.online(to(batch.states), taus).float(), to(batch.actions))
         losses = quantile_huber_loss(predicted, target, taus)
@@ -329,11 +333,21 @@ class Learner:
         self.optimizer.step()
         return loss.item()
 
-    def next_actions(self, next_states, next_quantiles):
-        """a* of each next state: the target network's greedy action, or with --double-q on the online one's."""
+    def next_samples(self, next_states, next_quantiles):
+        """The target's samples at s', [B, N']: those of a*, the target network's greedy action (with
+        --double-q on, the online one's), or with --munchausen on the soft value over pi(.|s')."""
+        if self.args.munchausen == "on":
+            log_pi = torch.log_softmax(next_quantiles.mean(dim=2) / self.args.munchausen_tau, dim=1)[:, :, None]
+            return (log_pi.exp() * (next_quantiles - self.args.munchausen_tau * log_pi)).sum(dim=1)
         if self.args.double_q == "on":
-            return self.online.q_values(next_states).argmax(dim=1)
-        return next_quantiles.mean(dim=2).argmax(dim=1)
+            return of_action(next_quantiles, self.online.q_values(next_states).argmax(dim=1))
+        return of_action(next_quantiles, next_quantiles.mean(dim=2).argmax(dim=1))
+
+    def munchausen_bonus(self, states, actions):
+        """alpha tau max(log pi(a|s), -1), [B, 1]: the target network's log-policy of the action taken."""
+        fractions = self.target.fractions(len(actions), self.args.n_target_taus)
+        log_pi = torch.log_softmax(self.target(states, fractions).float().mean(dim=2) / self.args.munchausen_tau, dim=1)
+        return self.args.munchausen_alpha * self.args.munchausen_tau * log_pi.gather(1, actions[:, None]).clamp(min=-1.0)
 
     def autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.bf16)
@@ -364,11 +378,8 @@ def train(args):
     # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got
     print(f"training on {models.note_machine(progress, args)} (--precision {args.precision})",
           file=sys.stderr, flush=True)
-    records = Records(args, progress, learner, rng, device)  # logs, evaluations, checkpoints
-    stopping = []
-    handlers = {s: signal.signal(s, lambda signum, frame: stopping.append(signum))
-                for s in (signal.SIGINT, signal.SIGTERM)}
-    learner.stop_requested = lambda: bool(stopping)
+    records = Records(args, progress, learner, rng, device)  # logs, evaluations, checkpoints; notes Ctrl-C
+    stopping = records.stopping
     try:
         while progress["step"] < args.steps and not stopping and not records.out_of_time():  # (2)
             replay = options.follow_schedules(args, progress, learner, games, replay, rng)
@@ -385,24 +396,19 @@ def train(args):
                 losses = [learner.learn(replay) for _ in range(updates)]
             records.step(epsilon, ended_scores, losses)  # (3)
     finally:
-        games.close()
+        games.envs.close()
         if records.close() and args.keep_replay == "on":  # (4): a last checkpoint was written
             replay_file.save(args.out, replay, progress)
-        for s, h in handlers.items():
-            signal.signal(s, h)
-    if stopping:
+        records.release_signals()
+    if records.stopping:
         raise KeyboardInterrupt(progress["step"])
-    if records.out_of_time():
-        print(f"stopped at step {progress['step']}: the run has trained its {args.hours:g} hours (--hours)",
-              file=sys.stderr, flush=True)
     return records.best_model()
 
 
 def start(args, device):
     """Build the learner, the games and the replay buffer, or on --resume restore them from the
-    checkpoint (options, networks, optimizer, counters, random generators). Each start plays fresh
-    games; the buffer (7 GB when full) starts empty, and learning waits until it holds `fill`
-    transitions, unless --keep-replay on read back the buffer the run's last stop wrote."""
+    checkpoint. Each start plays fresh games; the buffer starts empty, and learning waits until it
+    holds `fill` transitions, unless --keep-replay on read back the buffer of the run's last stop."""
     state = checkpoint.begin(args)  # None for a new run
     replay_file.check_room(args.out, args.buffer_size, args.keep_replay)  # before hours of filling it
     rng = bot_common.seed_everything(args.seed)
@@ -428,20 +434,14 @@ def main(argv=None):
     try:
         args = parse_args(argv)
         bot_common.check_env_id(args.env)
-        if args.average:
-            print(f"wrote {models.export_average(args)}")
-            return
-        if args.export:
-            print(f"wrote {models.export_last(args, build_network)}")
+        if args.average or args.export:  # write one network and exit (training/models.py)
+            print(f"wrote {models.export_average(args) if args.average else models.export_last(args, build_network)}")
             return
         model = train(args)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
     except KeyboardInterrupt as stop:
-        if args is None or not stop.args or not checkpoint.exists(args.out):  # before the loop began
-            bot_common.fail("interrupted before training began: nothing was saved", code=130)
-        bot_common.fail(f"interrupted at step {stop.args[0]}: checkpoint saved in {args.out}; "
-                        f"continue with: python bot_6_train.py --out {args.out} --resume", code=130)
+        checkpoint.say_interrupted(args, stop.args[0] if stop.args else None)
     print(f"best model: {model}")
     print("its evaluation:", json.dumps(atari_model.read_card(model).get("evaluation", {})))
 

@@ -423,9 +423,27 @@ def test_double_q_lets_the_online_network_pick_the_next_action():
         by_online = learner.online.q_values(next_states).argmax(dim=1)
         by_target = next_out.mean(dim=2).argmax(dim=1)
         assert not torch.equal(by_online, by_target)  # otherwise the test could not tell them apart
-        assert torch.equal(learner.next_actions(next_states, next_out), by_target)
+        assert torch.equal(learner.next_samples(next_states, next_out), bot_6_train.of_action(next_out, by_target))
         args.double_q = "on"
-        assert torch.equal(learner.next_actions(next_states, next_out), by_online)
+        assert torch.equal(learner.next_samples(next_states, next_out), bot_6_train.of_action(next_out, by_online))
+
+
+def test_munchausen_target_is_the_soft_value_plus_the_scaled_log_policy():
+    """--munchausen on: y = G + alpha tau max(log pi(a|s), -1) + g^n sum_a' pi(a'|s') (Z(s', a') - tau log pi(a'|s')),
+    pi = softmax(Q_target / tau), computed here by hand for one transition."""
+    torch.manual_seed(0)
+    args = bot_6_train.parse_args(["--n-quantiles", "3", "--munchausen", "on", "--munchausen-tau", "0.5"])
+    args.bf16 = False
+    learner = bot_6_train.Learner(2, args, torch.device("cpu"))
+    next_quantiles = torch.tensor([[[1.0, 2.0, 3.0], [0.0, 0.0, 3.0]]])  # Q(s', .) = 2 and 1
+    pi = torch.softmax(torch.tensor([2.0, 1.0]) / 0.5, dim=0)
+    soft = pi[0] * (next_quantiles[0, 0] - 0.5 * pi[0].log()) + pi[1] * (next_quantiles[0, 1] - 0.5 * pi[1].log())
+    assert torch.allclose(learner.next_samples(None, next_quantiles)[0], soft)
+    states, actions = torch.randint(0, 256, (4, 4, 84, 84), dtype=torch.uint8), torch.tensor([0, 1, 0, 1])
+    with torch.no_grad():
+        log_pi = torch.log_softmax(learner.target.q_values(states) / 0.5, dim=1)[torch.arange(4), actions]
+        bonus = learner.munchausen_bonus(states, actions)[:, 0]
+    assert torch.allclose(bonus, 0.9 * 0.5 * log_pi.clamp(min=-1.0)) and (bonus <= 0).all()
 
 
 def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
@@ -434,8 +452,10 @@ def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
     out = tmp_path / "iqn"
     short = conftest.tiny(steps=1600)
     first = run_here("bot_6_train.py", "--out", out, *short, "--head", "iqn", "--n-taus", 4, "--n-target-taus", 6,
-                "--n-act-taus", 8, "--embedding-dim", 16, "--screen", "last")
+                "--n-act-taus", 8, "--embedding-dim", 16, "--screen", "last", "--munchausen", "on")
     assert first.returncode == 0, first.stderr
+    losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
+    assert losses and all(np.isfinite(losses))  # Munchausen's target trains
     resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--screen", "average",
                   "--replay", "prioritized", "--double-q", "on")
     assert resumed.returncode == 0, resumed.stderr
@@ -444,6 +464,7 @@ def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
     assert "double Q off -> on from step 1600" in resumed.stderr
     state = read_checkpoint(out)
     assert state["options"]["head"] == "iqn" and state["progress"]["step"] == 2400 and state["progress"]["updates"] > 0
+    assert state["options"]["munchausen"] == "on"  # a run option, kept on --resume
     assert state["progress"]["screen_schedule"] == [[0, "last"], [1600, "average"]]
     assert state["progress"]["replay_schedule"] == [[0, "uniform"], [1600, "prioritized"]]
     assert state["progress"]["double_q_schedule"] == [[0, "off"], [1600, "on"]]

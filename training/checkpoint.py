@@ -275,3 +275,11 @@ def estimate_moments(learner, replay):
     learner.moments_missing = False
     print(f"Adam's moments re-estimated from {done} batches at learning rate 0 (the checkpoint keeps none)",
           file=sys.stderr, flush=True)
+
+
+def say_interrupted(args, step):
+    """The trainer's one line at Ctrl-C or SIGTERM (exit 130): what was saved, and how to go on."""
+    if args is None or step is None or not exists(args.out):  # before the loop began
+        bot_common.fail("interrupted before training began: nothing was saved", code=130)
+    bot_common.fail(f"interrupted at step {step}: checkpoint saved in {args.out}; "
+                    f"continue with: python bot_6_train.py --out {args.out} --resume", code=130)

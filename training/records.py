@@ -1,6 +1,7 @@
 """The records of bot_6_train's loop: log rows, evaluations, checkpoints and the progress bar."""
 
 import os
+import signal
 import sys
 
 from training import checkpoint, logs, models
@@ -28,6 +29,11 @@ class Records:
         self.plotted_step = None  # an evaluation draws the curve; a stop right after it need not again
         self.bar = tqdm(total=args.steps, initial=progress["step"], unit="step", dynamic_ncols=True,
                         mininterval=1.0 if sys.stderr.isatty() else 30.0, desc="training")
+        # Ctrl-C and SIGTERM only note the stop: the loop ends at its step, with a last checkpoint
+        self.stopping = []
+        self.handlers = {s: signal.signal(s, lambda signum, frame: self.stopping.append(signum))
+                         for s in (signal.SIGINT, signal.SIGTERM)}
+        learner.stop_requested = lambda: bool(self.stopping)  # re-estimating Adam's moments stops too
 
     def step(self, epsilon, ended_scores, losses):
         args, progress, learner = self.args, self.progress, self.learner
@@ -65,12 +71,20 @@ class Records:
         """The bar closed; a last checkpoint and the curve (unless an evaluation drew it at this
         step), if the run went on since it started. Returns whether it wrote them."""
         self.bar.close()
+        if self.out_of_time():
+            print(f"stopped at step {self.progress['step']}: the run has trained its {self.args.hours:g} hours "
+                  "(--hours)", file=sys.stderr, flush=True)
         if self.progress["step"] > self.start_step:
             self.checkpoint()
             if self.plotted_step != self.progress["step"]:
                 models.plot(self.args)
             return True
         return False
+
+    def release_signals(self):
+        """Ctrl-C and SIGTERM do again what they did before the loop (the last files are written)."""
+        for s, handler in self.handlers.items():
+            signal.signal(s, handler)
 
     def best_model(self):
         model = models.best_model(self.args.out, self.args.model_name)
