@@ -1,6 +1,6 @@
 """bot_6's play beside the emulation alone: frames a second of each, and their ratio, in one run.
 
-    python benchmarks/play_speed.py                     # the shipped network, 10 games of 600 steps
+    python benchmarks/play_speed.py                     # the shipped network, 10 games of 2000 steps
     python benchmarks/play_speed.py --n-act-taus 8      # acting on 8 fractions instead of 32
 
 1. The emulation alone: the games bot_6_dqn.py plays side by side (the same environment and
@@ -8,6 +8,9 @@
    does, random actions, one thread, no network.
 2. `bot_6_dqn.play` on the same games, float32 unless --precision says otherwise, each game cut
    at --steps agent steps (the cost per frame does not depend on how long a game runs).
+
+Both are timed from the making of their environments on: each loads the game twice (about 0.1 s
+a time), seconds that a short benchmark would otherwise charge to one side only.
 
 Run it with nothing else busy on the cores.
 """
@@ -33,12 +36,13 @@ def emulation_alone(env_id, screen, games, steps):
     import cv2
 
     cv2.setNumThreads(1)
+    start = time.perf_counter()  # from the making of the environments on, as play() is timed
     envs = [atari_model.make_env(env_id, screen, disable_env_checker=True) for _ in range(games)]
     stack = atari_model.FrameStack(games)
     for slot, env in enumerate(envs):
         obs, _ = bot_common.seed_env(env, slot)
         stack.reset(slot, atari_model.preprocess(obs))
-    rng, frames, start = np.random.default_rng(0), 0, time.perf_counter()
+    rng, frames = np.random.default_rng(0), 0
     for _ in range(steps):
         for slot, env in enumerate(envs):
             obs, _, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
@@ -60,7 +64,7 @@ def main(argv=None):
     parser.add_argument("--model", default=bot_6_dqn.MODEL_PATH, help="the network that plays")
     parser.add_argument("--games", type=bot_common.positive_int, default=bot_6_dqn.NUM_EPISODES,
                         help="games side by side (bot_6_dqn.py's default %(default)s)")
-    parser.add_argument("--steps", type=bot_common.positive_int, default=600, help="agent steps a game")
+    parser.add_argument("--steps", type=bot_common.positive_int, default=2000, help="agent steps a game")
     parser.add_argument("--threads", type=bot_common.positive_int, default=bot_common.cpu_cores(),
                         help="threads of the network (the emulation runs on one)")
     parser.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
