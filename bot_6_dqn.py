@@ -15,6 +15,7 @@ import torch
 
 import atari_model
 import progress_file
+import side_by_side
 
 ENV_ID = "SpaceInvaders-v0"  # the tutorial's game: sticky actions 0.25, 2-4 frames per step
 MODEL_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "models", "SpaceInvaders-v0.safetensors")
@@ -37,92 +38,50 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
          progress=None):
     """Play `episodes` full games side by side; return (scores in game order, frames played).
 
-    Up to MAX_PARALLEL games run at once, one environment each, seeded once with seed + slot;
-    when a game ends, its environment starts the next game (if any is left). max_steps caps
-    the agent steps of one game (its score so far counts). record: a path for a video of
-    game 0. on_game_end(game, score, frames) is called as each game ends, on_frames(n) after each step
-    with the emulator frames it played in all games. show_values: the video shows beside each
-    screen the quantiles the network predicts for each action (value_panel.py). The games show the
-    screen the network was trained on (network.screen). bf16: the forward pass in bf16 autocast
-    (the weights stay float32). progress: a progress_file.ProgressFile that the games are written
-    to every few minutes and on Ctrl-C or SIGTERM (then progress_file.Stopped is raised), and that
-    they go on from if it holds games in progress.
+    Up to MAX_PARALLEL games run at once (side_by_side.Games: one environment each, seeded once
+    with seed + slot, the next game in a slot whose game ended); one forward pass chooses the
+    actions of them all, by argmax of Q(s, a), the mean of the quantiles, or at random with
+    probability epsilon. max_steps caps the agent steps of one game (its score so far counts).
+    record: a path for a video of game 0. on_game_end(game, score, frames) is called as each game
+    ends, on_frames(n) after each step with the emulator frames it played in all games.
+    show_values: the video shows beside each screen the quantiles the network predicts for each
+    action (value_panel.py). The games show the screen the network was trained on
+    (network.screen). bf16: the forward pass in bf16 autocast (the weights stay float32).
+    progress: a progress_file.ProgressFile that the games are written to every few minutes and on
+    Ctrl-C or SIGTERM (then progress_file.Stopped is raised), and that they go on from if it holds
+    games in progress.
     """
-    rng = np.random.default_rng(seed)
-    envs = [atari_model.make_env(env_id, network.screen, disable_env_checker=True)
-            for _ in range(min(episodes, MAX_PARALLEL))]
-    n_actions = envs[0].action_space.n
-    if network.n_actions != n_actions:
+    games = side_by_side.Games(env_id, network.screen, episodes, seed, MAX_PARALLEL, max_steps)
+    if network.n_actions != games.n_actions:
+        games.close()
         raise atari_model.ModelError(
-            f"the model has {network.n_actions} actions but {env_id} has {n_actions}: pick its own --env")
-    stack = atari_model.FrameStack(len(envs))
-    game_of = list(range(len(envs)))  # which game each slot is playing
-    scores = [0.0] * episodes
-    steps = [0] * len(envs)
-    game_frames = [0] * len(envs)  # emulator frames of each slot's game so far
-    last_steps = [None] * len(envs)  # [action, frames] of each slot's last step: what its emulator holds
-    video, values = [], []  # game 0's screens; with show_values, its predictions and actions
-    for slot, env in enumerate(envs):
-        obs, _ = bot_common.seed_env(env, seed + slot)
-        stack.reset(slot, atari_model.preprocess(obs))
-        if slot == 0 and record:
-            video.append(obs)
-    next_game = len(envs)
-    active = list(range(len(envs)))
-    frames = 0
+            f"the model has {network.n_actions} actions but {env_id} has {games.n_actions}: pick its own --env")
+    rng = np.random.default_rng(seed)
+    video, values = [games.first_screen] if record else [], []  # game 0's screens; its predictions and actions
     if progress is not None and progress.in_progress is not None:  # go on where the last run stopped
-        rng, kept = progress.restore(envs, stack)
-        game_of, scores, steps, game_frames, next_game, active, frames, last_steps = (
-            kept[name] for name in progress_file.GAMES)
-    while active:
+        rng, kept = progress.restore(games.envs, games.stack)
+        games.put_back(kept)
+    while games.active:
         if progress is not None and progress.due():  # the games as they stand, every few minutes and at a stop
-            progress.save(envs, stack, rng, dict(zip(progress_file.GAMES, (
-                game_of, scores, steps, game_frames, next_game, active, frames, last_steps))))
-        quantiles = predict_quantiles(network, torch.from_numpy(stack.frames[active]).to(device), bf16)
+            progress.save(games.envs, games.stack, rng, games.bookkeeping())
+        quantiles = predict_quantiles(network, torch.from_numpy(games.stack.frames[games.active]).to(device), bf16)
         actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
-        explore = rng.random(len(active)) < epsilon
-        actions[explore] = rng.integers(n_actions, size=int(explore.sum()))
-        if show_values and active[0] == 0 and game_of[0] == 0:
+        explore = rng.random(len(actions)) < epsilon
+        actions[explore] = rng.integers(games.n_actions, size=int(explore.sum()))
+        if show_values and games.playing(0):
             values.append((quantiles[0].cpu().numpy(), int(actions[0])))
-        still_active, played = [], 0
-        for slot, action in zip(active, actions):
-            env = envs[slot]
-            obs, reward, terminated, truncated, info = env.step(int(action))
-            last_steps[slot] = [int(action), int(info["episode_frame_number"] - game_frames[slot])]
-            played += last_steps[slot][1]
-            game_frames[slot] = info["episode_frame_number"]
-            game = game_of[slot]
-            scores[game] += reward
-            steps[slot] += 1
-            if record and game == 0:
-                video.append(obs)
-            capped = max_steps is not None and steps[slot] >= max_steps
-            if terminated or truncated or capped:
-                frames += info["episode_frame_number"]
-                if on_game_end:
-                    on_game_end(game, scores[game], info["episode_frame_number"])
-                if next_game >= episodes:
-                    continue
-                game_of[slot], next_game, steps[slot], game_frames[slot] = next_game, next_game + 1, 0, 0
-                obs, _ = env.reset()
-                last_steps[slot] = None
-                stack.reset(slot, atari_model.preprocess(obs))
-            else:
-                stack.append(slot, atari_model.preprocess(obs))
-            still_active.append(slot)
-        active = still_active
+        played = games.step(actions, on_game_end, video.append if record else None)
         if on_frames:
             on_frames(played)
-    action_names = envs[0].unwrapped.get_action_meanings()
-    for env in envs:
-        env.close()
+    action_names = games.envs[0].unwrapped.get_action_meanings()
+    games.close()
     if record:
         if show_values:
             import value_panel
 
             video = value_panel.annotate(video, values, action_names)
         write_video(record, video)
-    return scores, frames
+    return games.scores, games.frames
 
 
 def write_video(path, rgb_frames):
