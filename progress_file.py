@@ -152,7 +152,9 @@ class ProgressFile:
         """Write the games in progress (games: play()'s bookkeeping, the names of GAMES); raise
         Stopped after it if a signal asked to stop. Returns False, writing nothing, at the rare
         step after which an emulator's held action cannot be known: play() tries again at the next."""
-        held = [held_action(env, last_step) for env, last_step in zip(envs, games["last_steps"])]
+        # a slot whose games are all played never steps again: what its emulator holds does not matter
+        held = [held_action(env, last_step) if slot in games["active"] else 0
+                for slot, (env, last_step) in enumerate(zip(envs, games["last_steps"]))]
         if None in held:
             return False
         arrays = {"frames": stack.frames}

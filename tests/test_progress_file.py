@@ -14,6 +14,7 @@ import atari_model
 import bot_6_dqn
 import bot_common
 import progress_file
+import side_by_side
 from conftest import ROOT
 
 
@@ -248,3 +249,22 @@ def test_a_progress_file_that_cannot_be_written_again_is_refused_before_the_game
     with pytest.raises(bot_common.UserError, match=r"could not be written \(No space left on device\); the file"):
         bot_6_dqn.play(network, **games, progress=stop_at(progress, 10))
     assert open(path, "rb").read() == before  # the file there before is whole
+
+
+def test_a_save_waits_only_for_the_held_actions_of_slots_still_playing(untrained, tmp_path, monkeypatch):
+    """A step after which an emulator's held action cannot be known puts the save off to the next
+    step; a slot whose games are all played never steps again, so it never holds a save up."""
+    network, path = atari_model.load_model(untrained), str(tmp_path / "games.safetensors")
+    unknown_in = []
+    real = progress_file.held_action
+    monkeypatch.setattr(progress_file, "held_action",
+                        lambda env, last_step: None if env in unknown_in else real(env, last_step))
+    games = side_by_side.Games("SpaceInvaders-v0", network.screen, 3, 0, 2)
+    games.step([0, 0])
+    progress = progress_file.ProgressFile(path, {"seed": 0})
+    unknown_in.append(games.envs[1])
+    assert progress.save(games.envs, games.stack, np.random.default_rng(0), games.bookkeeping()) is False
+    games.active = [0]  # slot 1's games are over
+    assert progress.save(games.envs, games.stack, np.random.default_rng(0), games.bookkeeping()) is True
+    assert progress_file.ProgressFile(path, {"seed": 0}).in_progress[0]["held_actions"][1] == 0
+    games.close()
