@@ -29,7 +29,7 @@ import torch
 
 import atari_model
 import bot_common
-from training import checkpoint, models, options, prioritized_replay, replay_file
+from training import checkpoint, distill, models, options, prioritized_replay, replay_file
 from training.records import Records, crossed
 
 # --- hyperparameters (each is also an option: --learning-rate, --n-step, ...) ---------------------
@@ -49,6 +49,7 @@ TARGET_UPDATE = 1000  # gradient updates between copies of the online network in
 DOUBLE_Q = "off"  # "on": the online network picks the next action a*, the target network values it
 MUNCHAUSEN = "off"  # "on": Munchausen's target (Vieillard et al. 2020), below in Learner.learn
 MUNCHAUSEN_ALPHA, MUNCHAUSEN_TAU = 0.9, 0.03  # munchausen: its bonus' scale; the policy's temperature
+TEACHER = None  # a model file: learn its quantiles instead of the rewards' (distillation, training/distill.py)
 HEAD = "qr"  # "qr": N quantiles at fixed fractions (QR-DQN); "iqn": at sampled fractions (IQN)
 TORSO = "nature"  # the convolutions: "nature" (3 layers), "impala" (15, residual; about 9x the cost) or "impala-half"
 N_QUANTILES = 50  # qr: quantiles of the return per action
@@ -313,6 +314,17 @@ class Learner:
         """The loss of one replayed batch, and one step of Adam on it."""
         batch = replay.sample(self.args.batch_size)
         to = lambda a: torch.from_numpy(a).to(self.device)
+        losses = self.losses(batch, to)
+        loss = losses.mean() if batch.weights is None else (to(batch.weights) * losses).mean()
+        replay.update_priorities(batch.where, losses.detach())
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
+        self.optimizer.step()
+        return loss.item()
+
+    def losses(self, batch, to):
+        """Each transition's quantile Huber loss, [B], against its target samples y_j (learn)."""
         returns, discounts = to(batch.returns)[:, None], to(batch.discounts)[:, None]
         size = len(batch.actions)
         with self.autocast():
@@ -324,14 +336,7 @@ class Learner:
                     target = target + self.munchausen_bonus(to(batch.states), to(batch.actions))
             taus = self.online.fractions(size, self.args.n_taus)
             predicted = of_action(self.online(to(batch.states), taus).float(), to(batch.actions))
-        losses = quantile_huber_loss(predicted, target, taus)
-        loss = losses.mean() if batch.weights is None else (to(batch.weights) * losses).mean()
-        replay.update_priorities(batch.where, losses.detach())
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
-        self.optimizer.step()
-        return loss.item()
+        return quantile_huber_loss(predicted, target, taus)
 
     def next_samples(self, next_states, next_quantiles):
         """The target's samples at s', [B, N']: those of a*, the target network's greedy action (with
@@ -347,7 +352,7 @@ class Learner:
         """alpha tau max(log pi(a|s), -1), [B, 1]: the target network's log-policy of the action taken."""
         fractions = self.target.fractions(len(actions), self.args.n_target_taus)
         log_pi = torch.log_softmax(self.target(states, fractions).float().mean(dim=2) / self.args.munchausen_tau, dim=1)
-        return self.args.munchausen_alpha * self.args.munchausen_tau * log_pi.gather(1, actions[:, None]).clamp(min=-1.0)
+        return self.args.munchausen_alpha * self.args.munchausen_tau * log_pi.gather(1, actions[:, None]).clamp(-1.0)
 
     def autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.bf16)
@@ -355,9 +360,8 @@ class Learner:
 
 # --- 6. the loop ----------------------------------------------------------------------------------
 
-def epsilon_at(step, args):
-    fraction = min(step / args.epsilon_steps, 1.0)
-    return args.epsilon_start + fraction * (args.epsilon_end - args.epsilon_start)
+def epsilon_at(step, args):  # from EPSILON_START to EPSILON_END over EPSILON_STEPS, linearly
+    return args.epsilon_start + min(step / args.epsilon_steps, 1.0) * (args.epsilon_end - args.epsilon_start)
 
 
 def train(args):
@@ -375,13 +379,9 @@ def train(args):
     args.bf16 = atari_model.use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
     learner, games, replay, progress, rng, fill = start(args, device)  # (1)
-    # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got
-    print(f"training on {models.note_machine(progress, args)} (--precision {args.precision})",
-          file=sys.stderr, flush=True)
     records = Records(args, progress, learner, rng, device)  # logs, evaluations, checkpoints; notes Ctrl-C
-    stopping = records.stopping
     try:
-        while progress["step"] < args.steps and not stopping and not records.out_of_time():  # (2)
+        while progress["step"] < args.steps and not records.stopping and not records.out_of_time():  # (2)
             replay = options.follow_schedules(args, progress, learner, games, replay, rng)
             epsilon = epsilon_at(progress["step"], args)
             actions = learner.act(games.stack.frames, epsilon, rng)
@@ -406,14 +406,14 @@ def train(args):
 
 
 def start(args, device):
-    """Build the learner, the games and the replay buffer, or on --resume restore them from the
-    checkpoint. Each start plays fresh games; the buffer starts empty, and learning waits until it
-    holds `fill` transitions, unless --keep-replay on read back the buffer of the run's last stop."""
+    """Build (on --resume: restore from the checkpoint) the learner, the games and the replay buffer.
+    Each start plays fresh games; learning waits for `fill` new transitions (0: --keep-replay's kept)."""
     state = checkpoint.begin(args)  # None for a new run
     replay_file.check_room(args.out, args.buffer_size, args.keep_replay)  # before hours of filling it
     rng = bot_common.seed_everything(args.seed)
     games = TrainingGames(args.env, args.num_envs, args.screen)
-    learner = Learner(games.n_actions, args, device)
+    learning = distill.student(Learner, quantile_huber_loss) if args.teacher else Learner  # (training/distill.py)
+    learner = learning(games.n_actions, args, device)
     progress = checkpoint.restore(state, learner, rng, args)
     progress["starts"] += 1
     replay, kept = make_replay(args, rng, progress if state is not None and args.keep_replay == "on" else None)

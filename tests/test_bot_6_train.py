@@ -19,8 +19,8 @@ import bot_6_train
 import bot_common
 import conftest
 from conftest import ROOT
-from test_bot_6 import play_lines
-from training import checkpoint, logs, models, options
+from test_bot_6 import SHIPPED, play_lines
+from training import checkpoint, distill, logs, models, options
 
 
 def read_rows(path):
@@ -668,3 +668,62 @@ def test_every_recipe_names_every_option_that_shapes_its_run():
         missing = set(options.RUN_OPTIONS) - not_shaping - unused[named["head"]] - set(named)
         assert not missing, f"{os.path.basename(path)} leaves {sorted(missing)} to the defaults"
         bot_6_train.parse_args(["--recipe", path])  # and the trainer reads it
+
+
+@pytest.mark.parametrize("teacher_head", ["qr", "iqn"])
+def test_a_student_learns_the_teacher_s_quantiles_not_the_rewards(tmp_path, teacher_head):
+    """--teacher MODEL: on replayed states the student's quantiles of every action move to the
+    teacher's; the rewards in the batch play no part."""
+    torch.manual_seed(0)
+    teacher_path = str(tmp_path / "teacher.safetensors")
+    teacher = (atari_model.QNetwork(6, 5, screen="average") if teacher_head == "qr" else
+               atari_model.ImplicitQuantileNetwork(6, 16, 8, screen="average"))
+    with torch.no_grad():  # a teacher whose values differ from action to action
+        teacher.head.bias.copy_(torch.linspace(-2, 2, teacher.head.bias.numel()))
+    atari_model.save_model(teacher, teacher_path, {"env": "SpaceInvaders-v0"})
+    args = bot_6_train.parse_args(["--head", "iqn", "--n-act-taus", "8", "--embedding-dim", "16", "--learning-rate",
+                                   "1e-3", "--batch-size", "4", "--teacher", teacher_path])
+    args.bf16 = False
+    student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))
+    replay = OneBatch(returns=[100.0, -100.0, 50.0, 0.0], discounts=[0.0, 0.0, 0.0, 0.0])
+    states = torch.from_numpy(replay.batch.states)
+    with torch.no_grad():
+        wanted = student.teacher.q_values(states)
+        before = (student.online.q_values(states) - wanted).abs().max().item()
+    for _ in range(300):
+        student.learn(replay)
+    with torch.no_grad():
+        after = (student.online.q_values(states) - wanted).abs().max().item()
+    assert before > 0.5 and after < 0.15 * before  # the teacher's values of all 6 actions, not the returns
+
+
+def test_a_teacher_of_another_screen_or_game_is_refused(run_here, tmp_path):
+    last = str(tmp_path / "last-screen.safetensors")
+    atari_model.save_model(atari_model.QNetwork(6, 5, screen="last"), last, {"env": "SpaceInvaders-v0"})
+    breakout = str(tmp_path / "breakout.safetensors")
+    atari_model.save_model(atari_model.QNetwork(4, 5, screen="average"), breakout, {"env": "Breakout-v0"})
+    for teacher, message in ((last, "sees the last screen: give the student --screen last"),
+                             (breakout, "has 4 actions, and SpaceInvaders-v0 6: distil a network of the same game"),
+                             (tmp_path / "missing.safetensors", "not found")):
+        refused = run_here("bot_6_train.py", "--out", tmp_path / "run", *conftest.tiny(steps=800), "--teacher",
+                           teacher)
+        assert refused.returncode == 1 and "Traceback" not in refused.stderr
+        assert message in refused.stderr.strip().splitlines()[-1]
+
+
+def test_a_distilled_student_trains_resumes_and_plays(run_here, tmp_path):
+    """One command distils the shipped network into a Nature-torso IQN student; a resume keeps the
+    teacher, and the student plays as any model does."""
+    out = tmp_path / "student"
+    first = run_here("bot_6_train.py", "--out", out, *conftest.tiny(steps=1600), "--head", "iqn", "--n-act-taus", 8,
+                     "--teacher", SHIPPED)
+    assert first.returncode == 0, first.stderr
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2400)
+    assert resumed.returncode == 0, resumed.stderr
+    state = read_checkpoint(out)
+    assert state["options"]["teacher"] == SHIPPED and state["progress"]["updates"] > 0
+    losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
+    assert losses and all(np.isfinite(losses))
+    assert atari_model.read_card(str(out / "SpaceInvaders-v0.safetensors"))["training_options"]["teacher"] == SHIPPED
+    play_lines(run_here("bot_6_dqn.py", "--model", out / "SpaceInvaders-v0.safetensors", "--episodes", 1,
+                        "--max-steps", 50), 1)

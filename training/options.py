@@ -23,7 +23,7 @@ from training import prioritized_replay
 RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size", "replay", "priority_exponent",
                "importance_exponent", "train_every", "learning_starts", "learning_rate", "adam_eps", "gamma",
                "n_step", "head", "torso", "n_quantiles", "n_taus", "n_target_taus", "n_act_taus", "embedding_dim",
-               "target_update", "double_q", "munchausen", "munchausen_alpha", "munchausen_tau", "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm",
+               "target_update", "double_q", "munchausen", "munchausen_alpha", "munchausen_tau", "teacher", "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm",
                "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "steps", "hours",
                "refill", "keep_replay", "moment_updates")
 # Options that only decide how long the run goes and what is logged, measured and written: a
@@ -44,7 +44,7 @@ SCHEDULED = {"learning_rate": ("learning rate", lambda value: f"lr {float(value)
 FIXED = tuple(key for key in RUN_OPTIONS if key not in ADJUSTABLE and key not in SCHEDULED)
 # Run options newer than the first checkpoints, and the value those checkpoints ran with
 OLD_CHECKPOINT_OPTIONS = {"head": "qr", "torso": "nature", "screen": "last", "replay": "uniform", "double_q": "off",
-                          "munchausen": "off", "munchausen_alpha": 0.9, "munchausen_tau": 0.03}
+                          "munchausen": "off", "munchausen_alpha": 0.9, "munchausen_tau": 0.03, "teacher": None}
 
 
 def build_parser(hp):
@@ -133,6 +133,8 @@ def add_learning_options(parser, hp):
     add("--munchausen-alpha", type=prob, default=hp.MUNCHAUSEN_ALPHA, help="munchausen: the scale of its bonus")
     add("--munchausen-tau", type=posf, default=hp.MUNCHAUSEN_TAU,
         help="munchausen: the temperature of the policy softmax(Q / tau)")
+    add("--teacher", metavar="MODEL", default=hp.TEACHER,
+        help="a model file whose quantiles the network learns instead of the rewards' (distillation)")
     add("--epsilon-start", type=prob, default=hp.EPSILON_START, help="initial exploration probability")
     add("--epsilon-end", type=prob, default=hp.EPSILON_END, help="final exploration probability")
     add("--epsilon-steps", type=pos, default=hp.EPSILON_STEPS, help="steps over which exploration decays")

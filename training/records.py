@@ -19,6 +19,9 @@ class Records:
         from tqdm import tqdm
 
         self.args, self.progress, self.learner, self.rng, self.device = args, progress, learner, rng, device
+        # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got
+        print(f"training on {models.note_machine(progress, args)} (--precision {args.precision})",
+              file=sys.stderr, flush=True)
         logs.start_logs(args.out, progress["step"], args.schedules)
         models.note_missing_best(args, progress)
         self.stopwatch = logs.Stopwatch(progress)
