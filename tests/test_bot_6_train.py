@@ -727,3 +727,14 @@ def test_a_distilled_student_trains_resumes_and_plays(run_here, tmp_path):
     assert atari_model.read_card(str(out / "SpaceInvaders-v0.safetensors"))["training_options"]["teacher"] == SHIPPED
     play_lines(run_here("bot_6_dqn.py", "--model", out / "SpaceInvaders-v0.safetensors", "--episodes", 1,
                         "--max-steps", 50), 1)
+
+
+def test_a_resume_refuses_a_teacher_file_that_changed(run_here, tmp_path):
+    teacher = tmp_path / "teacher.safetensors"
+    torch.manual_seed(0)
+    atari_model.save_model(atari_model.QNetwork(6, 5, screen="average"), str(teacher), {"env": "SpaceInvaders-v0"})
+    out = tmp_path / "student"
+    assert run_here("bot_6_train.py", "--out", out, *conftest.tiny(steps=800), "--teacher", teacher).returncode == 0
+    atari_model.save_model(atari_model.QNetwork(6, 5, screen="average"), str(teacher), {"env": "SpaceInvaders-v0"})
+    refused = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 1600)
+    assert refused.returncode == 1 and "is not the network this run began to learn" in refused.stderr.splitlines()[-1]

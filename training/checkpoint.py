@@ -30,7 +30,7 @@ import warnings
 import torch
 
 import bot_common
-from training import options
+from training import distill, options
 
 FORMAT = "bot_6_train-checkpoint-v3"
 WITH_MOMENTS = "bot_6_train-checkpoint-v2"  # the format before: Adam's moments in bf16, no checksums
@@ -245,6 +245,8 @@ def restore(state, learner, rng, args):
     if args.hours is not None and progress["hours"] >= args.hours:
         raise bot_common.UserError(f"the run in {args.out} has trained {progress['hours']:.3f} hours: "
                                    f"ask for more with --hours (now {args.hours:g})")
+    if getattr(args, "teacher", None):  # a distillation learns one teacher: the file must not change under it
+        distill.check_teacher(progress, args.teacher)
     return progress
 
 

@@ -20,6 +20,7 @@ import torch
 
 import atari_model
 import bot_common
+import progress_file
 
 
 def student(learner_class, quantile_huber_loss):
@@ -51,3 +52,12 @@ def student(learner_class, quantile_huber_loss):
             return losses.view(size, n_actions).mean(dim=1)
 
     return Student
+
+
+def check_teacher(progress, teacher):
+    """Note the teacher file's SHA-256 in the run's progress at its first start; refuse a resume
+    whose teacher file is another network (replaced by a newer one, say)."""
+    digest = progress_file.file_digest(teacher)
+    if progress.setdefault("teacher_sha256", digest) != digest:
+        raise bot_common.UserError(f"--teacher {teacher} is not the network this run began to learn (its SHA-256 "
+                                   "differs): put that file back, or distil the new one in a new run")
