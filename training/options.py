@@ -118,7 +118,8 @@ def add_learning_options(parser, hp):
     add("--head", choices=sorted(atari_model.HEADS), default=hp.HEAD,
         help="qr: N quantiles at fixed fractions (QR-DQN); iqn: quantiles at sampled fractions (IQN)")
     add("--torso", choices=list(atari_model.TORSOS), default=hp.TORSO,
-        help="the convolutions: nature (the Nature DQN's 3) or impala (IMPALA's 15, residual)")
+        help="the convolutions: nature (the Nature DQN's 3), impala (IMPALA's 15, residual) or impala-half "
+             "(IMPALA's at half the channels)")
     add("--n-quantiles", type=pos, default=hp.N_QUANTILES, help="quantiles per action (qr)")
     add("--n-taus", type=pos, default=hp.N_TAUS, help="fractions drawn for the online network's quantiles (iqn: N)")
     add("--n-target-taus", type=pos, default=hp.N_TARGET_TAUS, help="fractions drawn for the target's (iqn: N')")
