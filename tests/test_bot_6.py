@@ -480,7 +480,7 @@ def test_a_video_the_disk_cannot_hold_is_refused_and_the_older_one_kept(tmp_path
     assert [p.name for p in tmp_path.iterdir()] == [video.name]  # no temporary file left behind
 
 
-@pytest.mark.parametrize("after", [0.8, 6.0])
+@pytest.mark.parametrize("after", [1.5, 6.0])
 def test_ctrl_c_ends_play_in_one_line(tmp_path, after):
     """Ctrl-C while torch loads, or during the games without a progress file: one line, exit 130."""
     import signal
