@@ -293,15 +293,11 @@ def parse_args(argv):
                         help="write the measured mean and standard deviation into the model's JSON card")
     args = parser.parse_args(argv)
     if args.record:  # checked before the games: a video that cannot be written would waste them
-        folder = os.path.dirname(os.path.abspath(args.record))
         if os.path.splitext(args.record)[1].lower() not in (".mp4", ".avi", ".gif"):
             parser.error("--record needs a path ending in .mp4, .avi or .gif")
-        if os.path.isdir(args.record):
-            parser.error(f"--record {args.record} is a folder: give a file name in it")
-        if not os.path.isdir(folder):
-            parser.error(f"--record {args.record}: the folder {folder} does not exist; create it first")
-        if not os.access(folder, os.W_OK):
-            parser.error(f"--record {args.record}: the folder {folder} cannot be written to")
+        problem = bot_common.output_problem(args.record)
+        if problem:
+            parser.error(f"--record {args.record}{problem}")
     if args.record and args.progress_file:
         parser.error("--record keeps the video in memory, which a stop would lose: leave out --progress-file")
     if args.show_values and not args.record:
@@ -318,8 +314,7 @@ def main(argv=None):
     signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C is Python's again
     args = parse_args(argv)
     try:
-        atari_model.check_model_file(args.model)
-        device = prepare_play(args, [args.model])
+        device = prepare_play(args, [args.model])  # a missing model is said by load_model, below
         own_game = atari_model.read_card(args.model).get("env", ENV_ID)
         if args.save_score and args.env != own_game:  # the card's score is of its own game
             raise bot_common.UserError(f"--save-score records the model's score on {own_game}, its own game: "

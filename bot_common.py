@@ -70,13 +70,23 @@ def why(error):
     return (quoted.group(1) if quoted else text)[:80]
 
 
-def check_output(path, option):
-    """Refuse, before any work, an output file whose folder is missing or a path that is a folder."""
+def output_problem(path):
+    """Why `path` cannot take an output file (a folder; a folder missing or not writable), or None."""
     folder = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
-        raise UserError(f"{option} {path} is a folder: give a file name in it")
+        return " is a folder: give a file name in it"
     if not os.path.isdir(folder):
-        raise UserError(f"{option} {path}: the folder {folder} does not exist; create it first")
+        return f": the folder {folder} does not exist; create it first"
+    if not os.access(folder, os.W_OK):
+        return f": the folder {folder} cannot be written to"
+    return None
+
+
+def check_output(path, option):
+    """Refuse, before any work, an output file that `path` cannot take (output_problem)."""
+    problem = output_problem(path)
+    if problem:
+        raise UserError(f"{option} {path}{problem}")
 
 
 def write_figure(fig, png):

@@ -7,6 +7,7 @@ put the games back (`bookkeeping`, the names of progress_file.GAMES).
 
 import atari_model
 import bot_common
+import progress_file
 
 
 class Games:
@@ -34,8 +35,7 @@ class Games:
 
     def bookkeeping(self):
         """What a progress file keeps besides the emulators and stacks: {name in GAMES: value}."""
-        return {name: getattr(self, name) for name in ("game_of", "scores", "steps", "game_frames", "next_game",
-                                                       "active", "frames", "last_steps")}
+        return {name: getattr(self, name) for name in progress_file.GAMES}
 
     def put_back(self, kept):
         for name, value in kept.items():
