@@ -3,6 +3,9 @@
     python benchmarks/update_cost.py                  # QR-DQN and IQN with N = N' = 8, 16, 32, 64;
                                                       # then both with IMPALA's torso (IQN: N = N' = 8)
     python benchmarks/update_cost.py --batch-size 64
+    python benchmarks/update_cost.py --batch-size 64 --teacher models/SpaceInvaders-v0.safetensors
+                                                      # students of a network (distillation): QR-DQN and
+                                                      # IQN (N' = 8) on the Nature and half-width IMPALA torsos
 
 Random frames in a replay buffer of 16,000 transitions; each figure is the mean over --repeats
 calls after 5 to warm up. Run it with nothing else busy on the cores.
@@ -19,6 +22,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import atari_model  # noqa: E402
 import bot_6_train  # noqa: E402
+from training import distill  # noqa: E402
 
 def iqn(n):
     return ["--head", "iqn", "--n-taus", str(n), "--n-target-taus", str(n)]
@@ -26,6 +30,8 @@ def iqn(n):
 
 NETWORKS = [("qr, 50 quantiles", [])] + [(f"iqn, N = N' = {n}", iqn(n)) for n in (8, 16, 32, 64)] + [
     ("qr, impala torso", ["--torso", "impala"]), ("iqn 8, impala torso", iqn(8) + ["--torso", "impala"])]
+STUDENTS = [("qr student, nature", []), ("iqn 8 student, nature", iqn(8)),
+            ("qr student, impala-half", ["--torso", "impala-half"])]
 
 
 def filled_replay(rng, n_envs=8, steps=2000):
@@ -50,15 +56,19 @@ def main(argv=None):
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--repeats", type=int, default=40)
+    parser.add_argument("--teacher", metavar="MODEL", default=None,
+                        help="time students of this network instead (bot_6_train.py --teacher)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     replay = filled_replay(rng)
     stacks = np.zeros((8, 4, 84, 84), np.uint8)
-    for name, network in NETWORKS:
-        options = bot_6_train.parse_args(["--batch-size", str(args.batch_size), *network])
+    teacher = ["--teacher", args.teacher, "--screen", atari_model.load_model(args.teacher).screen] if args.teacher else []
+    learning = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss) if args.teacher else bot_6_train.Learner
+    for name, network in STUDENTS if args.teacher else NETWORKS:
+        options = bot_6_train.parse_args(["--batch-size", str(args.batch_size), *network, *teacher])
         options.bf16 = atari_model.use_bf16(options.precision, torch.device("cpu"))
-        learner = bot_6_train.Learner(6, options, torch.device("cpu"))
+        learner = learning(6, options, torch.device("cpu"))
         update = timed(lambda: learner.learn(replay), args.repeats)
         act = timed(lambda: learner.act(stacks, 0.01, rng), args.repeats)
         print(f"{name:20s} update (batch {args.batch_size}) {update:6.1f} ms   act (8 games) {act:5.2f} ms", flush=True)

@@ -665,7 +665,9 @@ def test_every_recipe_names_every_option_that_shapes_its_run():
     for path in recipes:
         with open(path) as f:
             named = json.load(f)["options"]
-        missing = set(options.RUN_OPTIONS) - not_shaping - unused[named["head"]] - set(named)
+        # a distillation draws the teacher's fractions whatever the student's head
+        uses = {"n_target_taus"} if named.get("teacher") else set()
+        missing = set(options.RUN_OPTIONS) - not_shaping - (unused[named["head"]] - uses) - set(named)
         assert not missing, f"{os.path.basename(path)} leaves {sorted(missing)} to the defaults"
         bot_6_train.parse_args(["--recipe", path])  # and the trainer reads it
 
