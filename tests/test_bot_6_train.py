@@ -699,6 +699,38 @@ def test_a_student_learns_the_teacher_s_quantiles_not_the_rewards(tmp_path, teac
     assert before > 0.5 and after < 0.15 * before  # the teacher's values of all 6 actions, not the returns
 
 
+def test_a_student_learns_the_teacher_s_choices_where_its_values_lie_close(tmp_path):
+    """The teacher's six values of a state lie within a few hundredths of a common level, as the
+    shipped network's do: the student's greedy action becomes the teacher's on each state (without
+    the KL term it did not within as many updates; benchmarks/distill_loss.py measures both losses
+    on the shipped network's own states)."""
+    # the teacher's quantiles of the 4 states: 3 + 0.02 x the action's rank, its best action another
+    # on each state, spread over -0.5..0.5 across its 5 fractions
+    ranks = torch.tensor([[5, 0, 1, 2, 3, 4], [0, 5, 1, 2, 3, 4], [1, 0, 5, 2, 3, 4], [2, 0, 1, 5, 3, 4]])
+    quantiles = 3.0 + 0.02 * ranks[:, :, None].float() + torch.linspace(-0.5, 0.5, 5)
+    teacher_path = str(tmp_path / "teacher.safetensors")
+    atari_model.save_model(atari_model.QNetwork(6, 5, screen="average"), teacher_path, {"env": "SpaceInvaders-v0"})
+    torch.manual_seed(0)
+    args = bot_6_train.parse_args(["--batch-size", "4", "--n-target-taus", "5", "--teacher", teacher_path])
+    args.bf16 = False
+    student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))
+    student.teacher = lambda states, fractions: quantiles  # the batch's 4 states, in order
+    replay = OneBatch(returns=[0.0] * 4, discounts=[0.0] * 4)
+    for _ in range(300):
+        student.learn(replay)
+    with torch.no_grad():
+        chosen = student.online.q_values(torch.from_numpy(replay.batch.states)).argmax(1)
+    assert chosen.tolist() == ranks.argmax(1).tolist()
+
+
+def test_the_policy_divergence_is_zero_only_for_the_same_ranking():
+    values = torch.tensor([[3.00, 3.01, 3.02], [1.0, 1.0, 1.0]])
+    assert distill.policy_divergence(values, values).abs().max() < 1e-6
+    assert distill.policy_divergence(values, values + 5.0).abs().max() < 1e-5  # the common level is free
+    reversed_ranking = values.flip(dims=[1])
+    assert distill.policy_divergence(values, reversed_ranking)[0] > 1.0  # 0.02 apart is a clear choice at T = 0.01
+
+
 def test_a_teacher_of_another_screen_or_game_is_refused(run_here, tmp_path):
     last = str(tmp_path / "last-screen.safetensors")
     atari_model.save_model(atari_model.QNetwork(6, 5, screen="last"), last, {"env": "SpaceInvaders-v0"})

@@ -1,19 +1,30 @@
-"""Distillation (`bot_6_train.py --teacher MODEL`): a network learns another network's quantiles,
-not the rewards' returns.
+"""Distillation (`bot_6_train.py --teacher MODEL`): a network learns another network's quantiles
+and its choices, not the rewards' returns.
 
 A strong network's play is dear: the shipped one's IMPALA torso costs more per screen than the
 emulator that draws it. A cheaper network (the student, any head and torso of the trainer's) can
 learn to play as it does from it (policy distillation, Rusu et al. 2016). The trainer's loop stays
 as it is: the student plays epsilon-greedily and fills the replay buffer, so it learns on the
 states that its own play reaches (as DAgger does), and its evaluations and best network are the
-trainer's. Only the target changes: for each replayed state s and every action a, the teacher's
-quantiles at N' fractions tau'_j are the samples
+trainer's. Only the loss changes. For each replayed state s, the teacher's quantiles of every
+action a at N' evenly spaced fractions tau'_j = (2j + 1) / 2N' are
 
-    y_{a,j} = Z^teacher_{tau'_j}(s, a),
+    y_{a,j} = Z^teacher_{tau'_j}(s, a),   Q^teacher(s, a) = mean_j y_{a,j}
 
-and the student's quantiles Z_{tau_i}(s, a) at its N fractions are fitted to them with the same
-quantile Huber loss, averaged over the actions. The rewards, the target network and the n-step
-returns take no part.
+(its values as it acts on N' fractions), and the student's loss is
+
+    L(s) = mean_a L_quantile(Z_tau(s, a), y_a) / N + KL(pi^teacher(.|s) || pi(.|s)),
+    pi(a|s) = softmax_a(Q(s, a) / T),   T = TEMPERATURE.
+
+The first term fits the student's N quantiles to the teacher's with the quantile Huber loss (its
+mean over them, not its sum): the shape of the return, which the values on a video show. It alone
+does not teach the choices: the teacher's values of the six actions lie within about 0.02 of each
+other, far less than what a student gets wrong of their common level early on, so that its greedy
+action is the teacher's little more often than a random one. The second term is Rusu et al.'s: a
+low temperature makes the softmax of values that close a clear ranking, and the KL divergence
+pushes the student's values of each action apart as the teacher's are, whatever their common
+level. The rewards, the target network and the n-step returns take no part. The temperature and
+the quantile term's mean were chosen by `benchmarks/distill_loss.py` (models/TRAINING.md, section 7).
 """
 
 import torch
@@ -21,6 +32,8 @@ import torch
 import atari_model
 import bot_common
 import progress_file
+
+TEMPERATURE = 0.003  # T of the policies compared: about a sixth of the median gap between the teacher's two best values
 
 
 def student(learner_class, quantile_huber_loss):
@@ -39,19 +52,32 @@ def student(learner_class, quantile_huber_loss):
 
         def losses(self, batch, to):
             """Each replayed state's loss, [B]: the quantile Huber loss of the student's quantiles of
-            each action against the teacher's, averaged over the actions."""
+            each action against the teacher's, averaged over the actions, plus the KL divergence of
+            the student's policy from the teacher's."""
             states, size = to(batch.states), len(batch.actions)
             with self.autocast():
-                with torch.no_grad():  # the teacher's fractions: drawn (IQN) or its own fixed ones (QR-DQN)
-                    target = self.teacher(states, self.teacher.fractions(size, self.args.n_target_taus)).float()
+                with torch.no_grad():  # the teacher's quantiles at N' evenly spaced fractions
+                    fractions = atari_model.midpoint_fractions(self.args.n_target_taus, states.device)
+                    target = self.teacher(states, fractions.expand(size, -1)).float()  # [B, A, N']
                 taus = self.online.fractions(size, self.args.n_taus)
                 predicted = self.online(states, taus).float()  # [B, A, N]
-            n_actions = predicted.shape[1]
-            losses = quantile_huber_loss(predicted.flatten(0, 1), target.flatten(0, 1),
-                                         taus.repeat_interleave(n_actions, dim=0))
-            return losses.view(size, n_actions).mean(dim=1)
+            return fitted_quantiles(predicted, target, taus) + policy_divergence(target.mean(dim=2), predicted.mean(dim=2))
+
+    def fitted_quantiles(predicted, target, taus):
+        """The quantile Huber loss of each state's quantiles [B, A, N] at fractions taus [B, N] against
+        the teacher's [B, A, N'], averaged over the actions and over the N quantiles, [B]."""
+        size, n_actions, n = predicted.shape
+        losses = quantile_huber_loss(predicted.flatten(0, 1), target.flatten(0, 1), taus.repeat_interleave(n_actions, dim=0))
+        return losses.view(size, n_actions).mean(dim=1) / n
 
     return Student
+
+
+def policy_divergence(teacher_values, values, temperature=TEMPERATURE):
+    """KL(pi^teacher || pi) for each row of action values [B, A], pi = softmax(values / temperature)."""
+    teacher_log_pi = torch.log_softmax(teacher_values / temperature, dim=1)
+    log_pi = torch.log_softmax(values / temperature, dim=1)
+    return (teacher_log_pi.exp() * (teacher_log_pi - log_pi)).sum(dim=1)
 
 
 def check_teacher(progress, teacher):
