@@ -42,33 +42,30 @@ HELD_OUT = 1000
 
 
 def teacher_states(teacher, games, steps, seed=41, epsilon=0.05):
-    """The frame stacks the teacher's own play shows it, uint8 [S, 4, 84, 84], and its quantiles there [S, A, 8]."""
+    """The frame stacks the teacher's own play shows it, uint8 [S, 4, 84, 84], and its quantiles there
+    [S, A, 8]: those it acts on (show_screen gave it TEACHER_FRACTIONS), as training/distill.py takes them."""
     play = side_by_side.Games(bot_6_dqn.ENV_ID, teacher.screen, games, seed, games)
-    rng, states = np.random.default_rng(seed), []
+    rng, states, quantiles = np.random.default_rng(seed), [], []
     for _ in range(steps):
         stacks = play.stack.frames[play.active].copy()
-        states.append(stacks)
         with torch.no_grad():
-            actions = teacher.q_values(torch.from_numpy(stacks)).argmax(1).numpy()
+            quantiles.append(teacher.quantiles(torch.from_numpy(stacks)))
+        states.append(stacks)
+        actions = quantiles[-1].mean(dim=2).argmax(dim=1).numpy()
         explore = rng.random(len(actions)) < epsilon
         actions[explore] = rng.integers(play.n_actions, size=int(explore.sum()))
         play.step(actions)
         if not play.active:
             break
     play.close()
-    states = np.concatenate(states)
-    fractions = atari_model.midpoint_fractions(TEACHER_FRACTIONS, "cpu")
-    with torch.no_grad():
-        quantiles = torch.cat([teacher(torch.from_numpy(part), fractions.expand(len(part), -1))
-                               for part in np.array_split(states, max(1, len(states) // 64))])
-    return states, quantiles
+    return np.concatenate(states), torch.cat(quantiles)
 
 
 def quantile_loss_sum(predicted, target):
     """The quantile Huber loss of a QR-DQN student's quantiles [B, A, N], summed over them, averaged over the actions."""
-    size, n_actions, n = predicted.shape
-    taus = atari_model.midpoint_fractions(n, "cpu").expand(size * n_actions, -1)
-    return bot_6_train.quantile_huber_loss(predicted.flatten(0, 1), target.flatten(0, 1), taus).view(size, n_actions).mean(1)
+    size, _, n = predicted.shape
+    taus = atari_model.midpoint_fractions(n, "cpu").expand(size, -1)
+    return distill.fitted_quantiles(predicted, target, taus, bot_6_train.quantile_huber_loss) * n
 
 
 def kl(temperature):
@@ -79,7 +76,8 @@ LOSSES = {
     "quantiles (sum over the 50)": quantile_loss_sum,
     "quantiles (sum) + KL at T = 0.01": lambda p, y: quantile_loss_sum(p, y) + kl(0.01)(p, y),
     "quantiles (mean) + KL at T = 0.01": lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(0.01)(p, y),
-    "quantiles (mean) + KL at T = 0.003 (distill.py)": lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(0.003)(p, y),
+    f"quantiles (mean) + KL at T = {distill.TEMPERATURE} (distill.py)":
+        lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(distill.TEMPERATURE)(p, y),
 }
 
 

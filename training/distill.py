@@ -61,16 +61,18 @@ def student(learner_class, quantile_huber_loss):
                     target = self.teacher(states, fractions.expand(size, -1)).float()  # [B, A, N']
                 taus = self.online.fractions(size, self.args.n_taus)
                 predicted = self.online(states, taus).float()  # [B, A, N]
-            return fitted_quantiles(predicted, target, taus) + policy_divergence(target.mean(dim=2), predicted.mean(dim=2))
-
-    def fitted_quantiles(predicted, target, taus):
-        """The quantile Huber loss of each state's quantiles [B, A, N] at fractions taus [B, N] against
-        the teacher's [B, A, N'], averaged over the actions and over the N quantiles, [B]."""
-        size, n_actions, n = predicted.shape
-        losses = quantile_huber_loss(predicted.flatten(0, 1), target.flatten(0, 1), taus.repeat_interleave(n_actions, dim=0))
-        return losses.view(size, n_actions).mean(dim=1) / n
+            return (fitted_quantiles(predicted, target, taus, quantile_huber_loss)
+                    + policy_divergence(target.mean(dim=2), predicted.mean(dim=2)))
 
     return Student
+
+
+def fitted_quantiles(predicted, target, taus, quantile_huber_loss):
+    """The quantile Huber loss of each state's quantiles [B, A, N] at fractions taus [B, N] against
+    the teacher's [B, A, N'], averaged over the actions and over the N quantiles, [B]."""
+    size, n_actions, n = predicted.shape
+    losses = quantile_huber_loss(predicted.flatten(0, 1), target.flatten(0, 1), taus.repeat_interleave(n_actions, dim=0))
+    return losses.view(size, n_actions).mean(dim=1) / n
 
 
 def policy_divergence(teacher_values, values, temperature=TEMPERATURE):
