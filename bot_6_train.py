@@ -232,7 +232,7 @@ def make_replay(args, rng, kept_for=None):
     """The buffer, drawing uniformly or (--replay prioritized) by priority (training/prioritized_replay.py),
     and how many transitions it holds: kept_for, the progress of a resume with --keep-replay on, reads
     back the buffer of its last stop (training/replay_file.py)."""
-    storage = ReplayBuffer(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
+    storage = distill.labelled(ReplayBuffer, args)(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
     kept = replay_file.load(args.out, storage, kept_for) if kept_for is not None else 0
     return prioritized_replay.drawing(storage, args), kept
 

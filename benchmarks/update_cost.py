@@ -8,7 +8,11 @@
                                                       # IQN (N' = 8) on the Nature and half-width IMPALA torsos
 
 Random frames in a replay buffer of 16,000 transitions; each figure is the mean over --repeats
-calls after 5 to warm up. Run it with nothing else busy on the cores.
+calls after 5 to warm up. A student's update is timed twice: with every replayed state new to the
+teacher, and with the teacher's quantiles of every state kept, as a run's buffer keeps them
+(training/distill.py), beside the teacher's pass over the 8 states that a step of 8 games stores.
+A run's update costs about the second plus the third times the states stored per update. Run it
+with nothing else busy on the cores.
 """
 
 import argparse
@@ -34,11 +38,21 @@ STUDENTS = [("qr student, nature", []), ("iqn 8 student, nature", iqn(8)),
             ("qr student, impala-half", ["--torso", "impala-half"])]
 
 
-def filled_replay(rng, n_envs=8, steps=2000):
-    replay = bot_6_train.ReplayBuffer(n_envs, n_envs * steps, 3, 0.99, rng)
-    for _ in range(steps):
-        replay.add(rng.integers(0, 256, (n_envs, 84, 84), dtype=np.uint8), np.zeros(n_envs, bool),
+def filled_replay(rng, n_envs=8, steps=2000, buffer_class=bot_6_train.ReplayBuffer):
+    replay = buffer_class(n_envs, n_envs * steps, 3, 0.99, rng)
+    for step in range(steps):
+        replay.add(rng.integers(0, 256, (n_envs, 84, 84), dtype=np.uint8), np.full(n_envs, step == 0),
                    rng.integers(6, size=n_envs), np.zeros(n_envs, np.float32), np.zeros(n_envs, bool))
+    return replay
+
+
+def labelled_replay(rng, student, n_envs=8, steps=64):
+    """A distillation's buffer of 512 states, the teacher's quantiles of every one of them kept already."""
+    replay = filled_replay(rng, n_envs, steps, distill.labelled(bot_6_train.ReplayBuffer, student.args))
+    games, slots = np.divmod(np.arange(n_envs * steps), steps)
+    for rows in np.array_split(np.arange(len(games)), 8):
+        where = games[rows], slots[rows]
+        replay.teacher_quantiles(where, torch.from_numpy(replay.stacks(*where)), student.teacher_quantiles)
     return replay
 
 
@@ -72,6 +86,12 @@ def main(argv=None):
         update = timed(lambda: learner.learn(replay), args.repeats)
         act = timed(lambda: learner.act(stacks, 0.01, rng), args.repeats)
         print(f"{name:20s} update (batch {args.batch_size}) {update:6.1f} ms   act (8 games) {act:5.2f} ms", flush=True)
+        if args.teacher:  # a run's buffer keeps the teacher's quantiles: about one teacher pass per state stored
+            labelled = labelled_replay(rng, learner)
+            kept = timed(lambda: learner.learn(labelled), args.repeats)
+            label = timed(lambda: learner.teacher_quantiles(torch.from_numpy(stacks)), args.repeats)
+            print(f"{'':20s} with the teacher's quantiles kept: update {kept:6.1f} ms, the teacher on the 8 states "
+                  f"of a step {label:5.1f} ms", flush=True)
 
 
 if __name__ == "__main__":

@@ -723,6 +723,27 @@ def test_a_student_learns_the_teacher_s_choices_where_its_values_lie_close(tmp_p
     assert chosen.tolist() == ranks.argmax(1).tolist()
 
 
+def test_a_student_shows_the_teacher_each_stored_state_about_once(tmp_path):
+    """The trainer's buffer keeps the teacher's quantiles for a distillation: 40 updates of 8 on
+    200 states show the teacher fewer states than the 320 replayed."""
+    teacher_path = str(tmp_path / "teacher.safetensors")
+    atari_model.save_model(atari_model.QNetwork(6, 5, screen="average"), teacher_path, {"env": "SpaceInvaders-v0"})
+    args = bot_6_train.parse_args(["--batch-size", "8", "--num-envs", "2", "--buffer-size", "200", "--teacher",
+                                   teacher_path])
+    args.bf16 = False
+    rng = np.random.default_rng(0)
+    replay = bot_6_train.make_replay(args, rng)[0]
+    for step in range(100):
+        replay.add(rng.integers(0, 256, (2, 84, 84), dtype=np.uint8), np.full(2, step == 0), rng.integers(6, size=2),
+                   np.zeros(2, np.float32), np.zeros(2, bool))
+    student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))
+    network, shown = student.teacher, []
+    student.teacher = lambda states, fractions: shown.append(len(states)) or network(states, fractions)
+    for _ in range(40):
+        assert np.isfinite(student.learn(replay))
+    assert 0 < sum(shown) <= 200 < 40 * 8
+
+
 def test_the_policy_divergence_is_zero_only_for_the_same_ranking():
     values = torch.tensor([[3.00, 3.01, 3.02], [1.0, 1.0, 1.0]])
     assert distill.policy_divergence(values, values).abs().max() < 1e-6

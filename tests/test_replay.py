@@ -1,11 +1,15 @@
 """The replay buffers rebuild exactly the stacks the network saw, and correct n-step returns;
 prioritized replay draws in proportion to priority, and only what uniform replay could draw."""
 
+import types
+
 import numpy as np
 import pytest
+import torch
 
 import atari_model
 from bot_6_train import ReplayBuffer
+from training import distill
 from training.prioritized_replay import PrioritizedReplay, SumTree
 
 
@@ -88,6 +92,34 @@ def test_stacks_and_returns_match_the_stream(capacity, steps, kind):
                 np.testing.assert_array_equal(next_states[b], next_stack)
             seen += 1
     assert seen == 20 * 64
+
+
+@pytest.mark.parametrize("kind", ["uniform", "prioritized"])
+def test_a_distillation_buffer_keeps_the_teacher_s_quantiles_of_a_state_until_its_slot_is_rewritten(kind):
+    """Each replayed state gets the quantiles the teacher gives its frames now, though the buffer is
+    written through several times; a state replayed again is not shown to the teacher again."""
+    labelled = distill.labelled(ReplayBuffer, types.SimpleNamespace(teacher="teacher.safetensors"))
+    storage = labelled(2, 2 * 40, 3, 0.9, np.random.default_rng(1))
+    replay = PrioritizedReplay(storage, 0.5, 0.5) if kind == "prioritized" else storage
+    quantiles = lambda states: (states.to(torch.float64).sum(dim=(2, 3))[:, None, :].expand(-1, 6, -1)
+                                + torch.arange(6.0, dtype=torch.float64)[:, None])  # [B, A = 6, N' = 4], exact
+    shown = []  # how many states each call showed the teacher
+    teacher = lambda states: shown.append(len(states)) or quantiles(states)
+    rng, replayed = np.random.default_rng(0), 0
+    for step in range(300):  # the 40 slots of each game are written 7 times over
+        first = (rng.random(2) < 0.05) | (step == 0)  # games begin at the first slot, as in training
+        replay.add(rng.integers(0, 256, (2, 84, 84), dtype=np.uint8), first, rng.integers(6, size=2),
+                   np.zeros(2, np.float32), np.zeros(2, bool))
+        if step % 3 == 0 and replay.can_sample():
+            batch = replay.sample(16)
+            states = torch.from_numpy(batch.states)
+            assert torch.equal(storage.teacher_quantiles(batch.where, states, teacher), quantiles(states)), step
+            shown_before = sum(shown)
+            assert torch.equal(storage.teacher_quantiles(batch.where, states, teacher), quantiles(states))
+            assert sum(shown) == shown_before  # the second time, every state's quantiles were kept ones
+            replayed += 16
+    assert storage.kept.shape == (2, 40, 6, 4)
+    assert 0 < sum(shown) < 0.8 * replayed  # states replayed again were not shown again
 
 
 def test_frames_are_stored_once():

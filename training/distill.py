@@ -25,8 +25,12 @@ low temperature makes the softmax of values that close a clear ranking, and the 
 pushes the student's values of each action apart as the teacher's are, whatever their common
 level. The rewards, the target network and the n-step returns take no part. The temperature and
 the quantile term's mean were chosen by `benchmarks/distill_loss.py` (models/TRAINING.md, section 7).
+The replay buffer keeps y of each state once the teacher has computed it (`TeacherLabels`).
 """
 
+import functools
+
+import numpy as np
 import torch
 
 import atari_model
@@ -36,6 +40,49 @@ import progress_file
 TEMPERATURE = 0.003  # T of the policies compared: about a sixth of the median gap between the teacher's two best values
 
 
+def labelled(buffer_class, args):
+    """bot_6_train's ReplayBuffer class, or where args name a teacher, one that also keeps the
+    teacher's quantiles of each state it holds once they have been computed (`TeacherLabels`)."""
+    return _labelled(buffer_class) if args.teacher else buffer_class
+
+
+@functools.cache
+def _labelled(buffer_class):
+    class TeacherLabels(buffer_class):
+        """The teacher's quantiles [A, N'] of a stored state, computed the first time the state is
+        replayed and kept until its slot is written anew. The teacher and its fractions are fixed, so a
+        state's quantiles are the same at every replay: the teacher's forward pass, most of what a
+        distillation update cost, then runs about once for each state stored instead of once for each
+        replay of it (8 times with --batch-size 64 --train-every 8). They take A x N' floats a slot (190
+        MB for a million states of Space Invaders at N' = 8), beside the frames' 7 GB. A slot's state is
+        its frame and the 3 before it: writing slot p changes the states of slots p..p+3, but p+1..p+3
+        are then the oldest, which replay no longer draws and which are written next."""
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.known = np.zeros((self.n_envs, self.capacity), dtype=bool)  # which slots' quantiles are kept
+            self.kept = None  # [games, slots, A, N'], made at the first batch (its shape is the teacher's)
+
+        def add(self, frames, first, actions, rewards, terminal):
+            self.known[:, self.pos] = False
+            super().add(frames, first, actions, rewards, terminal)
+
+        def teacher_quantiles(self, where, states, teacher):
+            """The quantiles of the states [B, 4, 84, 84] in slots where = (games, slots), [B, A, N']:
+            kept ones, and teacher(states) of the others, which are kept from then on."""
+            games, slots = where
+            new = np.flatnonzero(~self.known[games, slots])
+            if len(new):
+                computed = teacher(states[torch.from_numpy(new).to(states.device)])
+                if self.kept is None:
+                    self.kept = computed.new_zeros((self.n_envs, self.capacity) + computed.shape[1:])
+                self.kept[torch.from_numpy(games[new]), torch.from_numpy(slots[new])] = computed
+                self.known[games[new], slots[new]] = True
+            return self.kept[torch.from_numpy(games), torch.from_numpy(slots)]
+
+    return TeacherLabels
+
+
 def student(learner_class, quantile_huber_loss):
     """The trainer's learner class (bot_6_train.Learner), its targets the teacher's quantiles."""
 
@@ -43,6 +90,7 @@ def student(learner_class, quantile_huber_loss):
         def __init__(self, n_actions, args, device):
             super().__init__(n_actions, args, device)
             self.teacher = atari_model.load_model(args.teacher, device)
+            self.storage = None  # the replay buffer of the last update: a TeacherLabels keeps the teacher's quantiles
             if self.teacher.n_actions != n_actions:
                 raise bot_common.UserError(f"--teacher {args.teacher} has {self.teacher.n_actions} actions, and "
                                            f"{args.env} {n_actions}: distil a network of the same game")
@@ -50,15 +98,26 @@ def student(learner_class, quantile_huber_loss):
                 raise bot_common.UserError(f"--teacher {args.teacher} sees the {self.teacher.screen} screen: give "
                                            f"the student --screen {self.teacher.screen}, so that both see the same")
 
+        def learn(self, replay):
+            self.storage = getattr(replay, "storage", replay)  # prioritized replay wraps the buffer
+            return super().learn(replay)
+
+        def teacher_quantiles(self, states):
+            """The teacher's quantiles at N' evenly spaced fractions, [B, A, N']."""
+            with torch.no_grad(), self.autocast():
+                fractions = atari_model.midpoint_fractions(self.args.n_target_taus, states.device)
+                return self.teacher(states, fractions.expand(len(states), -1)).float()
+
         def losses(self, batch, to):
             """Each replayed state's loss, [B]: the quantile Huber loss of the student's quantiles of
             each action against the teacher's, averaged over the actions, plus the KL divergence of
             the student's policy from the teacher's."""
             states, size = to(batch.states), len(batch.actions)
+            if batch.where is not None and hasattr(self.storage, "teacher_quantiles"):  # kept in the buffer
+                target = self.storage.teacher_quantiles(batch.where, states, self.teacher_quantiles)
+            else:
+                target = self.teacher_quantiles(states)
             with self.autocast():
-                with torch.no_grad():  # the teacher's quantiles at N' evenly spaced fractions
-                    fractions = atari_model.midpoint_fractions(self.args.n_target_taus, states.device)
-                    target = self.teacher(states, fractions.expand(size, -1)).float()  # [B, A, N']
                 taus = self.online.fractions(size, self.args.n_taus)
                 predicted = self.online(states, taus).float()  # [B, A, N]
             return (fitted_quantiles(predicted, target, taus, quantile_huber_loss)
