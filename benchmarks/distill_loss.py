@@ -5,6 +5,10 @@ the same start on the same states, then scored by how often its greedy action is
     python benchmarks/distill_loss.py --updates 400
     python benchmarks/distill_loss.py --student models/distill-nature-qr/last.safetensors
                                                            # a trained student instead, on all the states
+    python benchmarks/distill_loss.py --games 16 --steps 1000 --updates 8000 --curve 1000
+                                                           # how far the trainer's loss takes a student:
+                                                           # its agreement every 1,000 updates, on states
+                                                           # it learns from and on 4 games it never sees
 
 1. The teacher (the shipped network, acting on 8 fractions) plays --games games side by side for
    --steps steps, epsilon 0.05 (seeds 41 on); every state it sees is kept, with its quantiles of
@@ -81,15 +85,22 @@ LOSSES = {
 }
 
 
-def train_student(loss, states, quantiles, learn_from, updates, seed=0):
-    """A QR-DQN student trained on batches of 64 of the states `learn_from`, the same for every call."""
+def train_student(loss, states, quantiles, learn_from, updates, seed=0, every=None, report=None, student_loss=None,
+                  torso="nature"):
+    """A QR-DQN student trained on batches of 64 of the states `learn_from`, the same for every call
+    (report(updates_done, student) after every `every` updates, where given; student_loss(student,
+    states, target) in place of loss(student(states), target), where given)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    student = atari_model.QNetwork(quantiles.shape[1], 50, screen="average")
+    student = atari_model.QNetwork(quantiles.shape[1], 50, screen="average", torso=torso)
     optimizer = torch.optim.Adam(student.parameters(), lr=bot_6_train.LEARNING_RATE, eps=bot_6_train.ADAM_EPS)
-    for _ in range(updates):
+    for done in range(updates):
+        if every and done and done % every == 0:
+            report(done, student)
         batch = rng.choice(learn_from, bot_6_train.BATCH_SIZE)
-        value = loss(student(torch.from_numpy(states[batch])), quantiles[batch]).mean()
+        batch_states = torch.from_numpy(states[batch])
+        value = (student_loss(student, batch_states, quantiles[batch]) if student_loss else
+                 loss(student(batch_states), quantiles[batch])).mean()
         optimizer.zero_grad()
         value.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), bot_6_train.MAX_GRAD_NORM)
@@ -98,12 +109,17 @@ def train_student(loss, states, quantiles, learn_from, updates, seed=0):
 
 
 def agreement(student, states, rows, teacher_values):
-    """How often the student's greedy action is the teacher's on states[rows], and the mean gap of their values."""
+    """How often the student's greedy action is the teacher's on states[rows], the mean gap of their
+    values, and what the student's choice loses in the teacher's values: max_a Q_T(s, a) - Q_T(s, a_student),
+    averaged (where the teacher's best two lie within a hair, choosing either loses next to nothing)."""
     with torch.no_grad():
         values = torch.cat([student.q_values(torch.from_numpy(states[part]))
                             for part in np.array_split(rows, max(1, len(rows) // 100))])
-    agree = (values.argmax(1) == teacher_values[rows].argmax(1)).float().mean().item()
-    return agree, (values - teacher_values[rows]).abs().mean().item()
+    teacher = teacher_values[rows]
+    chosen = values.argmax(1)
+    agree = (chosen == teacher.argmax(1)).float().mean().item()
+    lost = (teacher.max(1).values - teacher.gather(1, chosen[:, None])[:, 0]).mean().item()
+    return agree, (values - teacher).abs().mean().item(), lost
 
 
 def main(argv=None):
@@ -115,6 +131,14 @@ def main(argv=None):
     parser.add_argument("--threads", type=bot_common.positive_int, default=bot_common.cpu_cores())
     parser.add_argument("--student", metavar="MODEL", default=None,
                         help="score this network on the teacher's states instead of training students")
+    parser.add_argument("--curve", metavar="UPDATES", type=bot_common.positive_int, default=None,
+                        help="train one student with training/distill.py's loss, and every UPDATES updates give its "
+                             "agreement on 1,000 of the states it learns from and on those of 4 other games")
+    parser.add_argument("--temperature", type=float, default=distill.TEMPERATURE,
+                        help="with --curve: the KL term's temperature T")
+    parser.add_argument("--torso", choices=atari_model.TORSOS, default="nature", help="with --curve: the student's torso")
+    parser.add_argument("--shift", metavar="PIXELS", type=int, default=0,
+                        help="with --curve: shift each screen the student learns from by up to PIXELS at random")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
@@ -130,8 +154,12 @@ def main(argv=None):
     print(f"{len(states)} states of the teacher's play; the median gap between its two best values: "
           f"{(ranked[:, -1] - ranked[:, -2]).median():.4f}", flush=True)
     if student is not None:
-        agree, gap = agreement(student, states, np.arange(len(states)), values)
-        print(f"{args.student}: greedy action the teacher's on {agree:.1%} of them; mean |Q - Q_teacher| {gap:.3f}")
+        agree, gap, lost = agreement(student, states, np.arange(len(states)), values)
+        print(f"{args.student}: greedy action the teacher's on {agree:.1%} of them; mean |Q - Q_teacher| {gap:.3f}; "
+              f"its choices lose {lost:.4f} of the teacher's values a state")
+        return
+    if args.curve:
+        learning_curve(teacher, states, quantiles, args)
         return
     order = np.random.default_rng(0).permutation(len(states))
     held_out, learn_from = order[:HELD_OUT], order[HELD_OUT:]
@@ -139,8 +167,36 @@ def main(argv=None):
     print("|---|---|---|---|")
     for name, loss in LOSSES.items():
         start = time.perf_counter()
-        agree, gap = agreement(train_student(loss, states, quantiles, learn_from, args.updates), states, held_out, values)
+        agree, gap, _ = agreement(train_student(loss, states, quantiles, learn_from, args.updates), states, held_out,
+                                  values)
         print(f"| {name} | {agree:.1%} | {gap:.3f} | {time.perf_counter() - start:.0f} |", flush=True)
+
+
+def learning_curve(teacher, states, quantiles, args):
+    """--curve: one student, its agreement on states it learns from and on games it never sees."""
+    unseen, unseen_quantiles = teacher_states(teacher, 4, args.steps, seed=41 + args.games)
+    seen = np.random.default_rng(0).choice(len(states), HELD_OUT, replace=False)
+    every_unseen = np.arange(len(unseen))
+    print(f"{len(unseen)} states of 4 other games held out")
+    print(f"random shifts of the student's screens: up to {args.shift} pixels" if args.shift else "no random shifts")
+    values = unseen_quantiles.mean(2)
+    print(f"a QR-DQN student on the {args.torso} torso; the KL term at T = {args.temperature}; on the other games a random choice loses "
+          f"{(values.max(1).values[:, None] - values).mean():.4f} of the teacher's value a state")
+    print("| updates of 64 | greedy action the teacher's: states learned from | other games | "
+          "teacher's value its choices lose there | mean |Q - Q_teacher| there |")
+    print("|---|---|---|---|---|")
+
+    def report(done, student):
+        learned = agreement(student, states, seen, quantiles.mean(2))[0]
+        other, gap, lost = agreement(student, unseen, every_unseen, unseen_quantiles.mean(2))
+        print(f"| {done} | {learned:.1%} | {other:.1%} | {lost:.4f} | {gap:.3f} |", flush=True)
+
+    rule = lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(args.temperature)(p, y)  # distill.py's, at --temperature
+    shifts = torch.Generator().manual_seed(0)
+    loss = (lambda student, batch_states, target: rule(student(distill.random_shift(batch_states, args.shift, shifts)),
+                                                        target)) if args.shift else None
+    report(args.updates, train_student(rule, states, quantiles, np.arange(len(states)), args.updates,
+                                       every=args.curve, report=report, student_loss=loss, torso=args.torso))
 
 
 if __name__ == "__main__":
