@@ -85,6 +85,16 @@ LOSSES = {
 }
 
 
+def random_shift(states, pixels, generator=None):
+    """Each frame stack [B, 4, 84, 84] moved by up to `pixels` in each direction at random, the edge
+    pixels repeated into the gap (DrQ's augmentation, Kostrikov et al. 2021), uint8."""
+    size, _, height, width = states.shape
+    padded = torch.nn.functional.pad(states.float(), (pixels,) * 4, mode="replicate")
+    rows, cols = torch.randint(0, 2 * pixels + 1, (2, size), generator=generator).tolist()
+    return torch.stack([padded[b, :, r:r + height, c:c + width] for b, (r, c) in enumerate(zip(rows, cols))]).to(
+        states.dtype)
+
+
 def train_student(loss, states, quantiles, learn_from, updates, seed=0, every=None, report=None, student_loss=None,
                   torso="nature"):
     """A QR-DQN student trained on batches of 64 of the states `learn_from`, the same for every call
@@ -193,7 +203,7 @@ def learning_curve(teacher, states, quantiles, args):
 
     rule = lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(args.temperature)(p, y)  # distill.py's, at --temperature
     shifts = torch.Generator().manual_seed(0)
-    loss = (lambda student, batch_states, target: rule(student(distill.random_shift(batch_states, args.shift, shifts)),
+    loss = (lambda student, batch_states, target: rule(student(random_shift(batch_states, args.shift, shifts)),
                                                         target)) if args.shift else None
     report(args.updates, train_student(rule, states, quantiles, np.arange(len(states)), args.updates,
                                        every=args.curve, report=report, student_loss=loss, torso=args.torso))

@@ -126,16 +126,6 @@ def student(learner_class, quantile_huber_loss):
     return Student
 
 
-def random_shift(states, pixels, generator=None):
-    """Each frame stack [B, 4, 84, 84] moved by up to `pixels` in each direction at random, the edge
-    pixels repeated into the gap (DrQ's augmentation, Kostrikov et al. 2021), uint8."""
-    size, _, height, width = states.shape
-    padded = torch.nn.functional.pad(states.float(), (pixels,) * 4, mode="replicate")
-    rows, cols = torch.randint(0, 2 * pixels + 1, (2, size), generator=generator).tolist()
-    return torch.stack([padded[b, :, r:r + height, c:c + width] for b, (r, c) in enumerate(zip(rows, cols))]).to(
-        states.dtype)
-
-
 def fitted_quantiles(predicted, target, taus, quantile_huber_loss):
     """The quantile Huber loss of each state's quantiles [B, A, N] at fractions taus [B, N] against
     the teacher's [B, A, N'], averaged over the actions and over the N quantiles, [B]."""
