@@ -76,12 +76,16 @@ def kl(temperature):
     return lambda predicted, target: distill.policy_divergence(target.mean(2), predicted.mean(2), temperature)
 
 
+def trainers_loss(temperature=distill.TEMPERATURE):
+    """training/distill.py's loss: the quantiles' term averaged over the 50, plus the KL term at `temperature`."""
+    return lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(temperature)(p, y)
+
+
 LOSSES = {
     "quantiles (sum over the 50)": quantile_loss_sum,
     "quantiles (sum) + KL at T = 0.01": lambda p, y: quantile_loss_sum(p, y) + kl(0.01)(p, y),
     "quantiles (mean) + KL at T = 0.01": lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(0.01)(p, y),
-    f"quantiles (mean) + KL at T = {distill.TEMPERATURE} (distill.py)":
-        lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(distill.TEMPERATURE)(p, y),
+    f"quantiles (mean) + KL at T = {distill.TEMPERATURE} (distill.py)": trainers_loss(),
 }
 
 
@@ -95,11 +99,11 @@ def random_shift(states, pixels, generator=None):
         states.dtype)
 
 
-def train_student(loss, states, quantiles, learn_from, updates, seed=0, every=None, report=None, student_loss=None,
+def train_student(loss, states, quantiles, learn_from, updates, seed=0, every=None, report=None, augment=None,
                   torso="nature"):
     """A QR-DQN student trained on batches of 64 of the states `learn_from`, the same for every call
-    (report(updates_done, student) after every `every` updates, where given; student_loss(student,
-    states, target) in place of loss(student(states), target), where given)."""
+    (report(updates_done, student) after every `every` updates, where given; the student sees
+    augment(states) instead of the states, where given)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     student = atari_model.QNetwork(quantiles.shape[1], 50, screen="average", torso=torso)
@@ -109,8 +113,7 @@ def train_student(loss, states, quantiles, learn_from, updates, seed=0, every=No
             report(done, student)
         batch = rng.choice(learn_from, bot_6_train.BATCH_SIZE)
         batch_states = torch.from_numpy(states[batch])
-        value = (student_loss(student, batch_states, quantiles[batch]) if student_loss else
-                 loss(student(batch_states), quantiles[batch])).mean()
+        value = loss(student(augment(batch_states) if augment else batch_states), quantiles[batch]).mean()
         optimizer.zero_grad()
         value.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), bot_6_train.MAX_GRAD_NORM)
@@ -189,24 +192,24 @@ def learning_curve(teacher, states, quantiles, args):
     every_unseen = np.arange(len(unseen))
     print(f"{len(unseen)} states of 4 other games held out")
     print(f"random shifts of the student's screens: up to {args.shift} pixels" if args.shift else "no random shifts")
-    values = unseen_quantiles.mean(2)
-    print(f"a QR-DQN student on the {args.torso} torso; the KL term at T = {args.temperature}; on the other games a random choice loses "
-          f"{(values.max(1).values[:, None] - values).mean():.4f} of the teacher's value a state")
+    seen_values, unseen_values = quantiles.mean(2), unseen_quantiles.mean(2)
+    print(f"a QR-DQN student on the {args.torso} torso; the KL term at T = {args.temperature}; on the other games "
+          f"a random choice loses {(unseen_values.max(1).values[:, None] - unseen_values).mean():.4f} of the "
+          "teacher's value a state")
     print("| updates of 64 | greedy action the teacher's: states learned from | other games | "
           "teacher's value its choices lose there | mean |Q - Q_teacher| there |")
     print("|---|---|---|---|---|")
 
     def report(done, student):
-        learned = agreement(student, states, seen, quantiles.mean(2))[0]
-        other, gap, lost = agreement(student, unseen, every_unseen, unseen_quantiles.mean(2))
+        learned = agreement(student, states, seen, seen_values)[0]
+        other, gap, lost = agreement(student, unseen, every_unseen, unseen_values)
         print(f"| {done} | {learned:.1%} | {other:.1%} | {lost:.4f} | {gap:.3f} |", flush=True)
 
-    rule = lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(args.temperature)(p, y)  # distill.py's, at --temperature
     shifts = torch.Generator().manual_seed(0)
-    loss = (lambda student, batch_states, target: rule(student(random_shift(batch_states, args.shift, shifts)),
-                                                        target)) if args.shift else None
-    report(args.updates, train_student(rule, states, quantiles, np.arange(len(states)), args.updates,
-                                       every=args.curve, report=report, student_loss=loss, torso=args.torso))
+    augment = (lambda batch_states: random_shift(batch_states, args.shift, shifts)) if args.shift else None
+    report(args.updates, train_student(trainers_loss(args.temperature), states, quantiles, np.arange(len(states)),
+                                       args.updates, every=args.curve, report=report, augment=augment,
+                                       torso=args.torso))
 
 
 if __name__ == "__main__":
