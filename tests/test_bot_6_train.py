@@ -617,6 +617,18 @@ def test_hours_stop_a_run_that_resumes_for_more(run_here, tmp_path):
     assert refused.returncode == 1 and "ask for more with --hours" in refused.stderr.strip().splitlines()[-1]
 
 
+def test_no_limit_of_hours_is_said_with_none_or_a_recipe_s_null(tmp_path, monkeypatch):
+    monkeypatch.setattr(bot_6_train, "HOURS", 8.0)  # a default with a limit, as a one-night default would have
+    assert bot_6_train.parse_args([]).hours == 8.0
+    assert bot_6_train.parse_args(["--hours", "none"]).hours is None
+    assert bot_6_train.parse_args(["--hours", "2.5"]).hours == 2.5
+    recipe = tmp_path / "recipe.json"
+    recipe.write_text(json.dumps({"about": "no limit", "options": {"hours": None}}))
+    assert bot_6_train.parse_args(["--recipe", str(recipe)]).hours is None
+    refused = conftest.run_script_in_process("bot_6_train.py", "--hours", "0")
+    assert refused.returncode == 2 and "--hours: must be a positive number, got 0" in refused.stderr
+
+
 STOPWATCH = """
 import sys, time
 sys.path.insert(0, {root!r})
@@ -655,10 +667,11 @@ def test_the_trainer_stays_a_lesson_of_at_most_450_lines():
 
 def test_every_recipe_names_every_option_that_shapes_its_run():
     """A recipe replays its run whatever the trainer's defaults become: it names each option of the
-    run but those of how the run is logged, named and resumed, and those its head does not use."""
+    run but those of how the run is logged, named and resumed, and those its head does not use. Its
+    hours too: a run without a limit says so with null, which stays null under a default of 8 hours."""
     import glob
 
-    not_shaping = {"model_name", "refill", "moment_updates", "log_every", "hours", "keep_replay"}
+    not_shaping = {"model_name", "refill", "moment_updates", "log_every", "keep_replay"}
     unused = {"qr": {"n_taus", "n_target_taus", "n_act_taus", "embedding_dim"}, "iqn": {"n_quantiles"}}
     recipes = sorted(glob.glob(os.path.join(ROOT, "recipes", "*.json")))
     assert len(recipes) >= 6

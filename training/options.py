@@ -51,13 +51,14 @@ def build_parser(hp):
     """The parser of bot_6_train.py; hp: the module whose upper-case names are the defaults."""
     parser = argparse.ArgumentParser(description=hp.__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    pos, posf = bot_common.positive_int, bot_common.positive_float
+    pos = bot_common.positive_int
     add = parser.add_argument
     add("--recipe", metavar="FILE", default=None,
         help="a JSON recipe: the options of a whole run, with schedules for the scheduled ones")
     add("--steps", type=pos, default=hp.STEPS, help="environment steps in all (the run's total, also on --resume)")
-    add("--hours", type=posf, default=hp.HOURS,
-        help="stop (with a checkpoint, to be resumed) once the run has trained this many hours in all")
+    add("--hours", type=hours_limit, default=hp.HOURS,
+        help="stop (with a checkpoint, to be resumed) once the run has trained this many hours in all "
+             "(none: no limit, the run goes on to its --steps)")
     add("--out", default=hp.OUT_DIR, help="folder for the checkpoint, logs, curve and best model")
     add("--resume", action="store_true", help="continue the run whose checkpoint is in --out")
     # the two export modes each write one file and exit, so asking for both is a mistake
@@ -75,6 +76,11 @@ def build_parser(hp):
         help="arithmetic of the network during training (auto: bf16 where the hardware is fast at it)")
     add_learning_options(parser, hp)
     return parser
+
+
+def hours_limit(text):
+    """--hours: a positive number of training hours, or "none" (a recipe's null) for no limit."""
+    return None if str(text).lower() == "none" else bot_common.positive_float(text)
 
 
 def add_learning_options(parser, hp):
