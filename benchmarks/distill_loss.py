@@ -84,7 +84,7 @@ def trainers_loss(temperature=distill.TEMPERATURE):
 LOSSES = {
     "quantiles (sum over the 50)": quantile_loss_sum,
     "quantiles (sum) + KL at T = 0.01": lambda p, y: quantile_loss_sum(p, y) + kl(0.01)(p, y),
-    "quantiles (mean) + KL at T = 0.01": lambda p, y: quantile_loss_sum(p, y) / p.shape[2] + kl(0.01)(p, y),
+    "quantiles (mean) + KL at T = 0.01": trainers_loss(0.01),
     f"quantiles (mean) + KL at T = {distill.TEMPERATURE} (distill.py)": trainers_loss(),
 }
 
@@ -147,10 +147,10 @@ def main(argv=None):
     parser.add_argument("--curve", metavar="UPDATES", type=bot_common.positive_int, default=None,
                         help="train one student with training/distill.py's loss, and every UPDATES updates give its "
                              "agreement on 1,000 of the states it learns from and on those of 4 other games")
-    parser.add_argument("--temperature", type=float, default=distill.TEMPERATURE,
+    parser.add_argument("--temperature", type=bot_common.positive_float, default=distill.TEMPERATURE,
                         help="with --curve: the KL term's temperature T")
     parser.add_argument("--torso", choices=atari_model.TORSOS, default="nature", help="with --curve: the student's torso")
-    parser.add_argument("--shift", metavar="PIXELS", type=int, default=0,
+    parser.add_argument("--shift", metavar="PIXELS", type=bot_common.non_negative_int, default=0,
                         help="with --curve: shift each screen the student learns from by up to PIXELS at random")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
