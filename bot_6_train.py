@@ -33,14 +33,14 @@ from training import checkpoint, distill, models, options, prioritized_replay, r
 from training.records import Records, crossed
 
 # --- hyperparameters (each is also an option: --learning-rate, --n-step, ...) ---------------------
-STEPS = 10_000_000  # environment steps (agent decisions) in all, about 3 emulator frames each
-HOURS = None  # or stop after this many hours of training in all (pilots compared at equal time)
+STEPS = 6_000_000  # environment steps (agent decisions) in all, about 3 emulator frames each ...
+HOURS = 8.0  # ... or stop after this many hours of training in all (one night; none: no limit)
 NUM_ENVS = 8  # games played side by side while collecting experience
 BUFFER_SIZE = 1_000_000  # transitions kept for replay (7 KB each: one 84x84 frame and a few bytes)
 LEARNING_STARTS = 20_000  # environment steps stored (after each start or resume) before learning
 BATCH_SIZE = 64  # transitions per gradient update
 TRAIN_EVERY = 16  # environment steps per gradient update: each transition is replayed 4 times
-LEARNING_RATE = 1e-4  # Adam
+LEARNING_RATE = [[0, 1e-4], [2_000_000, 2.5e-5], [4_000_000, 1e-5]]  # Adam's, [step, rate]: lower as scores level off
 ADAM_EPS = 0.01 / 64  # Adam's epsilon as in the QR-DQN paper: 0.01 / batch size
 MAX_GRAD_NORM = 10.0  # gradients are clipped to this norm
 GAMMA = 0.99  # discount factor

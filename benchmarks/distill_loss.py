@@ -107,7 +107,7 @@ def train_student(loss, states, quantiles, learn_from, updates, seed=0, every=No
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     student = atari_model.QNetwork(quantiles.shape[1], 50, screen="average", torso=torso)
-    optimizer = torch.optim.Adam(student.parameters(), lr=bot_6_train.LEARNING_RATE, eps=bot_6_train.ADAM_EPS)
+    optimizer = torch.optim.Adam(student.parameters(), lr=bot_6_train.LEARNING_RATE[0][1], eps=bot_6_train.ADAM_EPS)
     for done in range(updates):
         if every and done and done % every == 0:
             report(done, student)

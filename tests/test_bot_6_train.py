@@ -617,9 +617,8 @@ def test_hours_stop_a_run_that_resumes_for_more(run_here, tmp_path):
     assert refused.returncode == 1 and "ask for more with --hours" in refused.stderr.strip().splitlines()[-1]
 
 
-def test_no_limit_of_hours_is_said_with_none_or_a_recipe_s_null(tmp_path, monkeypatch):
-    monkeypatch.setattr(bot_6_train, "HOURS", 8.0)  # a default with a limit, as a one-night default would have
-    assert bot_6_train.parse_args([]).hours == 8.0
+def test_no_limit_of_hours_is_said_with_none_or_a_recipe_s_null(tmp_path):
+    assert bot_6_train.parse_args([]).hours == 8.0  # the default: one night
     assert bot_6_train.parse_args(["--hours", "none"]).hours is None
     assert bot_6_train.parse_args(["--hours", "2.5"]).hours == 2.5
     recipe = tmp_path / "recipe.json"
@@ -683,6 +682,16 @@ def test_every_recipe_names_every_option_that_shapes_its_run():
         missing = set(options.RUN_OPTIONS) - not_shaping - (unused[named["head"]] - uses) - set(named)
         assert not missing, f"{os.path.basename(path)} leaves {sorted(missing)} to the defaults"
         bot_6_train.parse_args(["--recipe", path])  # and the trainer reads it
+
+
+def test_the_trainer_s_defaults_are_the_one_night_recipe():
+    """`python bot_6_train.py` runs recipes/one-night.json: every option a run keeps, and every
+    schedule, is the same from the defaults as from the recipe; the night stops by itself."""
+    night = bot_6_train.parse_args(["--recipe", os.path.join(ROOT, "recipes", "one-night.json")])
+    defaults = bot_6_train.parse_args([])
+    assert options.run_options(defaults) == options.run_options(night)
+    assert defaults.schedules == night.schedules
+    assert defaults.hours == 8.0 and len(defaults.schedules["learning_rate"]) > 1
 
 
 @pytest.mark.parametrize("teacher_head", ["qr", "iqn"])
