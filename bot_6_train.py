@@ -33,14 +33,14 @@ from training import checkpoint, distill, models, options, prioritized_replay, r
 from training.records import Records, crossed
 
 # --- hyperparameters (each is also an option: --learning-rate, --n-step, ...) ---------------------
-STEPS = 6_000_000  # environment steps (agent decisions) in all, about 3 emulator frames each ...
+STEPS = 4_500_000  # environment steps (agent decisions) in all, about 3 emulator frames each ...
 HOURS = 8.0  # ... or stop after this many hours of training in all (one night; none: no limit)
 NUM_ENVS = 8  # games played side by side while collecting experience
 BUFFER_SIZE = 1_000_000  # transitions kept for replay (7 KB each: one 84x84 frame and a few bytes)
 LEARNING_STARTS = 20_000  # environment steps stored (after each start or resume) before learning
 BATCH_SIZE = 64  # transitions per gradient update
 TRAIN_EVERY = 16  # environment steps per gradient update: each transition is replayed 4 times
-LEARNING_RATE = [[0, 1e-4], [2_000_000, 2.5e-5], [4_000_000, 1e-5]]  # Adam's, [step, rate]: lower as scores level off
+LEARNING_RATE = [[0, 1e-4], [3_500_000, 2.5e-5]]  # Adam's, [step, rate]: lower for the last hours
 ADAM_EPS = 0.01 / 64  # Adam's epsilon as in the QR-DQN paper: 0.01 / batch size
 MAX_GRAD_NORM = 10.0  # gradients are clipped to this norm
 GAMMA = 0.99  # discount factor
@@ -50,8 +50,8 @@ DOUBLE_Q = "off"  # "on": the online network picks the next action a*, the targe
 MUNCHAUSEN = "off"  # "on": Munchausen's target (Vieillard et al. 2020), below in Learner.learn
 MUNCHAUSEN_ALPHA, MUNCHAUSEN_TAU = 0.9, 0.03  # munchausen: its bonus' scale; the policy's temperature
 TEACHER = None  # a model file: learn its quantiles instead of the rewards' (distillation, training/distill.py)
-HEAD = "qr"  # "qr": N quantiles at fixed fractions (QR-DQN); "iqn": at sampled fractions (IQN)
-TORSO = "nature"  # the convolutions: "nature" (3 layers), "impala" (15, residual; about 9x the cost) or "impala-half"
+HEAD = "iqn"  # "qr": N quantiles at fixed fractions (QR-DQN); "iqn": at sampled fractions (IQN)
+TORSO = "impala"  # the convolutions: "nature" (3 layers), "impala" (15, residual; about 9x the cost) or "impala-half"
 N_QUANTILES = 50  # qr: quantiles of the return per action
 N_TAUS, N_TARGET_TAUS = 8, 8  # iqn: fractions drawn per update for the online (N) and target (N') quantiles
 N_ACT_TAUS = 32  # iqn: evenly spaced fractions whose quantiles' mean is Q(s, a) when acting (K)

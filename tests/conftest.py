@@ -74,10 +74,12 @@ def run_here():
     return run_script_in_process
 
 
-# Small training runs: batches of 8 (the defaults' 64 would make updates most of a test's time),
+# Small training runs: QR-DQN on the Nature torso and batches of 8 (the defaults' IQN on IMPALA's
+# torso and batches of 64 would make updates most of a test's time),
 # short evaluation games, a buffer of 4000 transitions, Adam's moments re-estimated from 10 batches
 # on a resume (the default 1000 would be most of a resume's time)
-TINY = ["--threads", 1, "--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800, "--num-envs", 4,
+TINY = ["--threads", 1, "--head", "qr", "--torso", "nature", "--steps", 3200, "--buffer-size", 4000,
+        "--learning-starts", 800, "--num-envs", 4,
         "--batch-size", 8, "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 100, "--log-every", 400,
         "--epsilon-steps", 2000, "--moment-updates", 10]
 

@@ -412,7 +412,7 @@ def test_learning_fits_the_n_step_target(head):
 def test_double_q_lets_the_online_network_pick_the_next_action():
     """--double-q on: a* = argmax Q_online(s'), valued by the target network; off: argmax Q_target(s')."""
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--n-quantiles", "5"])
+    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--n-quantiles", "5"])
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     torch.manual_seed(1)
@@ -432,7 +432,8 @@ def test_munchausen_target_is_the_soft_value_plus_the_scaled_log_policy():
     """--munchausen on: y = G + alpha tau max(log pi(a|s), -1) + g^n sum_a' pi(a'|s') (Z(s', a') - tau log pi(a'|s')),
     pi = softmax(Q_target / tau), computed here by hand for one transition."""
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--n-quantiles", "3", "--munchausen", "on", "--munchausen-tau", "0.5"])
+    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--n-quantiles", "3", "--munchausen", "on",
+                                   "--munchausen-tau", "0.5"])
     args.bf16 = False
     learner = bot_6_train.Learner(2, args, torch.device("cpu"))
     next_quantiles = torch.tensor([[[1.0, 2.0, 3.0], [0.0, 0.0, 3.0]]])  # Q(s', .) = 2 and 1
@@ -483,8 +484,8 @@ def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
     assert atari_model.load_model(str(model)).screen == "last"  # evaluated at step 1600, before the change
 
 
-RECIPE_TINY = {"steps": 2400, "buffer_size": 4000, "learning_starts": 400, "num_envs": 4, "batch_size": 8,
-               "moment_updates": 10,
+RECIPE_TINY = {"head": "qr", "torso": "nature", "steps": 2400, "buffer_size": 4000, "learning_starts": 400,
+               "num_envs": 4, "batch_size": 8, "moment_updates": 10,
                "eval_every": 1200, "eval_games": 1, "eval_max_steps": 100, "log_every": 400, "epsilon_steps": 1600,
                "screen": "last"}
 
@@ -692,6 +693,12 @@ def test_the_trainer_s_defaults_are_the_one_night_recipe():
     assert options.run_options(defaults) == options.run_options(night)
     assert defaults.schedules == night.schedules
     assert defaults.hours == 8.0 and len(defaults.schedules["learning_rate"]) > 1
+    # the night is the shipped network's run, cut short: the same options but its end and its rate's cut
+    shipped = bot_6_train.parse_args(["--recipe", os.path.join(ROOT, "recipes", "spaceinvaders-iqn-impala.json")])
+    differ = {key for key, value in options.run_options(shipped).items() if value != getattr(defaults, key)}
+    assert differ == {"steps", "hours", "keep_replay"}
+    assert defaults.schedules["learning_rate"][0] == shipped.schedules["learning_rate"][0]
+    assert defaults.schedules["learning_rate"][1][0] < shipped.schedules["learning_rate"][1][0]
 
 
 @pytest.mark.parametrize("teacher_head", ["qr", "iqn"])
@@ -733,7 +740,8 @@ def test_a_student_learns_the_teacher_s_choices_where_its_values_lie_close(tmp_p
     teacher_path = str(tmp_path / "teacher.safetensors")
     atari_model.save_model(atari_model.QNetwork(6, 5, screen="average"), teacher_path, {"env": "SpaceInvaders-v0"})
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--batch-size", "4", "--n-target-taus", "5", "--teacher", teacher_path])
+    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--batch-size", "4", "--n-target-taus", "5",
+                                   "--teacher", teacher_path])
     args.bf16 = False
     student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))
     student.teacher = lambda states, fractions: quantiles  # the batch's 4 states, in order

@@ -41,8 +41,8 @@ def test_moments_are_re_estimated_at_learning_rate_zero():
     """Re-estimating leaves the weights as they are; on one batch, whose gradient g is then the
     same each time, Adam's bias-corrected moments come out as exactly g and g^2."""
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--n-quantiles", "3", "--batch-size", "4", "--moment-updates", "20",
-                                   "--max-grad-norm", "1e9"])
+    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--n-quantiles", "3", "--batch-size", "4",
+                                   "--moment-updates", "20", "--max-grad-norm", "1e9"])
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     replay = OneBatch(returns=[1.0, -1.0, 0.5, 0.0], discounts=[0.0, 0.0, 0.5, 0.25])
