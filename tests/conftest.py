@@ -78,8 +78,9 @@ def run_here():
 # torso and batches of 64 would make updates most of a test's time),
 # short evaluation games, a buffer of 4000 transitions, Adam's moments re-estimated from 10 batches
 # on a resume (the default 1000 would be most of a resume's time)
-TINY = ["--threads", 1, "--head", "qr", "--torso", "nature", "--steps", 3200, "--buffer-size", 4000,
-        "--learning-starts", 800, "--num-envs", 4,
+CHEAP_NETWORK = ["--head", "qr", "--torso", "nature"]
+TINY = ["--threads", 1, *CHEAP_NETWORK, "--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800,
+        "--num-envs", 4,
         "--batch-size", 8, "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 100, "--log-every", 400,
         "--epsilon-steps", 2000, "--moment-updates", 10]
 

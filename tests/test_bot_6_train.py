@@ -412,7 +412,7 @@ def test_learning_fits_the_n_step_target(head):
 def test_double_q_lets_the_online_network_pick_the_next_action():
     """--double-q on: a* = argmax Q_online(s'), valued by the target network; off: argmax Q_target(s')."""
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--n-quantiles", "5"])
+    args = bot_6_train.parse_args([*conftest.CHEAP_NETWORK, "--n-quantiles", "5"])
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     torch.manual_seed(1)
@@ -432,7 +432,7 @@ def test_munchausen_target_is_the_soft_value_plus_the_scaled_log_policy():
     """--munchausen on: y = G + alpha tau max(log pi(a|s), -1) + g^n sum_a' pi(a'|s') (Z(s', a') - tau log pi(a'|s')),
     pi = softmax(Q_target / tau), computed here by hand for one transition."""
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--n-quantiles", "3", "--munchausen", "on",
+    args = bot_6_train.parse_args([*conftest.CHEAP_NETWORK, "--n-quantiles", "3", "--munchausen", "on",
                                    "--munchausen-tau", "0.5"])
     args.bf16 = False
     learner = bot_6_train.Learner(2, args, torch.device("cpu"))
@@ -740,7 +740,7 @@ def test_a_student_learns_the_teacher_s_choices_where_its_values_lie_close(tmp_p
     teacher_path = str(tmp_path / "teacher.safetensors")
     atari_model.save_model(atari_model.QNetwork(6, 5, screen="average"), teacher_path, {"env": "SpaceInvaders-v0"})
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--batch-size", "4", "--n-target-taus", "5",
+    args = bot_6_train.parse_args([*conftest.CHEAP_NETWORK, "--batch-size", "4", "--n-target-taus", "5",
                                    "--teacher", teacher_path])
     args.bf16 = False
     student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))

@@ -12,6 +12,7 @@ from safetensors.torch import save_file
 
 import atari_model
 import bot_6_train
+import conftest
 import bot_common
 from test_bot_6_train import OneBatch
 from training import checkpoint, options
@@ -41,7 +42,7 @@ def test_moments_are_re_estimated_at_learning_rate_zero():
     """Re-estimating leaves the weights as they are; on one batch, whose gradient g is then the
     same each time, Adam's bias-corrected moments come out as exactly g and g^2."""
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--head", "qr", "--torso", "nature", "--n-quantiles", "3", "--batch-size", "4",
+    args = bot_6_train.parse_args([*conftest.CHEAP_NETWORK, "--n-quantiles", "3", "--batch-size", "4",
                                    "--moment-updates", "20", "--max-grad-norm", "1e9"])
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
