@@ -29,7 +29,7 @@ import torch
 
 import atari_model
 import bot_common
-from training import checkpoint, distill, models, options, prioritized_replay, replay_file
+from training import allocator, checkpoint, distill, models, options, prioritized_replay, replay_file
 from training.records import Records, crossed
 
 # --- hyperparameters (each is also an option: --learning-rate, --n-step, ...) ---------------------
@@ -367,17 +367,17 @@ def epsilon_at(step, args):  # from EPSILON_START to EPSILON_END over EPSILON_ST
 def train(args):
     """Train on args.env; return the path of the best model.
 
-    Order of steps: (1) seed and build everything, or restore it from the checkpoint; (2) each
-    vector step: follow the schedules, act epsilon-greedily, step the games and store the
-    transitions; once the buffer holds LEARNING_STARTS new transitions (--refill on a resume),
-    one gradient update every TRAIN_EVERY steps (the target network copied every TARGET_UPDATE
-    updates); (3) logs every LOG_EVERY steps, an evaluation every EVAL_EVERY, a checkpoint every
-    CHECKPOINT_MINUTES; (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint (and with
-    --keep-replay on, the replay buffer beside it).
+    Order of steps: (1) seed and build everything, or restore it from the checkpoint; (2) each vector
+    step: follow the schedules, act epsilon-greedily, step the games and store the transitions; once the
+    buffer holds LEARNING_STARTS new transitions (--refill on a resume), one gradient update every
+    TRAIN_EVERY steps (the target network copied every TARGET_UPDATE updates); (3) logs every LOG_EVERY
+    steps, an evaluation every EVAL_EVERY, a checkpoint every CHECKPOINT_MINUTES; (4) at the end, or on
+    Ctrl-C / SIGTERM, a last checkpoint (and with --keep-replay on, the replay buffer beside it).
     """
     device = atari_model.pick_device(args.device)
     args.bf16 = atari_model.use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
+    allocator.keep_freed_memory()  # each update's buffers are not faulted in afresh (training/allocator.py)
     learner, games, replay, progress, rng, fill = start(args, device)  # (1)
     records = Records(args, progress, learner, rng, device)  # logs, evaluations, checkpoints; notes Ctrl-C
     try:
