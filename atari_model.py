@@ -19,6 +19,8 @@ Weights are stored as safetensors, with the network's shape and the preprocessin
 file's metadata and in a small JSON file beside it. Nothing is ever unpickled.
 """
 
+import ctypes
+import ctypes.util
 import json
 import math
 import os
@@ -379,6 +381,29 @@ def load_model(path, device="cpu"):
     network.load_state_dict(tensors)
     network.eval()
     return network.to(device)
+
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt's parameter numbers (glibc's malloc.h)
+KEEP_FREED = 2**31 - 1  # bytes: free heap kept, and the smallest allocation mapped apart (mallopt takes an int)
+
+
+def keep_freed_memory():
+    """Keep the memory a forward or backward pass frees for the next one; return whether it was set
+    (False where the C library is not glibc, as on macOS, Windows or musl: nothing changes there).
+
+    Each update or batch of play allocates its activations afresh (tens of MB on IMPALA's torso) and
+    frees them at its end. By default glibc's malloc gives the largest a mapping of their own,
+    unmapped when freed, and gives free memory at its heap's top back to the kernel: the next
+    pass's first touch of each 4 KB page is then a page fault and the page is zeroed again. With
+    both thresholds raised, freed memory stays in the heap for the next pass; what is kept never
+    exceeds what was in use at once before, and arrays over 2 GB (the replay buffer) still get
+    mappings of their own.
+    """
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c")).mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    return mallopt(M_TRIM_THRESHOLD, KEEP_FREED) == 1 and mallopt(M_MMAP_THRESHOLD, KEEP_FREED) == 1
 
 
 def pick_device(name):

@@ -240,12 +240,13 @@ def choose_game(args, model_paths):
 
 
 def prepare_play(args, model_paths=()):
-    """Seeding, threads, the device, the arithmetic (args.bf16) and the game (choose_game) of the play
+    """Seeding, threads and memory, the device, the arithmetic (args.bf16) and the game (choose_game) of the play
     options; returns the device. Raises UserError for an unknown environment, a missing GPU or
     --precision bf16 on hardware without it."""
     choose_game(args, model_paths)
     bot_common.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
+    atari_model.keep_freed_memory()  # each batch of games reuses the memory the last one freed
     device = atari_model.pick_device(args.device)
     side_by_side = min(args.episodes, MAX_PARALLEL)
     args.bf16 = atari_model.use_bf16(args.precision, device) and (args.precision == "bf16" or side_by_side > 1)

@@ -29,7 +29,7 @@ import torch
 
 import atari_model
 import bot_common
-from training import allocator, checkpoint, distill, models, options, prioritized_replay, replay_file
+from training import checkpoint, distill, models, options, prioritized_replay, replay_file
 from training.records import Records, crossed
 
 # --- hyperparameters (each is also an option: --learning-rate, --n-step, ...) ---------------------
@@ -377,7 +377,7 @@ def train(args):
     device = atari_model.pick_device(args.device)
     args.bf16 = atari_model.use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
-    allocator.keep_freed_memory()  # each update's buffers are not faulted in afresh (training/allocator.py)
+    atari_model.keep_freed_memory()  # each update reuses the memory the last one freed: no page faults
     learner, games, replay, progress, rng, fill = start(args, device)  # (1)
     records = Records(args, progress, learner, rng, device)  # logs, evaluations, checkpoints; notes Ctrl-C
     try:

@@ -6,6 +6,5 @@
 * `checkpoint`: saving a run and resuming it (safetensors, small enough to commit);
 * `records`: what the loop writes as it goes: log rows, evaluations, checkpoints, a progress bar;
 * `logs`: the CSV logs, the training clock and the learning curve;
-* `models`: evaluating a network, its model card, and exporting or averaging networks;
-* `allocator`: memory that an update frees kept for the next one (no page faults to take it back).
+* `models`: evaluating a network, its model card, and exporting or averaging networks.
 """

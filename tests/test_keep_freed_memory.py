@@ -1,4 +1,4 @@
-"""training/allocator.py: memory freed by one update is reused by the next, without page faults."""
+"""atari_model.keep_freed_memory: memory freed by one pass is reused by the next, without page faults."""
 
 import platform
 import subprocess
@@ -14,8 +14,8 @@ CYCLES = """
 import resource, sys
 import numpy as np
 sys.path.insert(0, {root!r})
-from training import allocator
-print(allocator.keep_freed_memory() if {keep} else None)
+import atari_model
+print(atari_model.keep_freed_memory() if {keep} else None)
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(30):
     a, b = np.ones(40 << 20, np.uint8), np.ones(13 << 20, np.uint8)
