@@ -240,9 +240,9 @@ def choose_game(args, model_paths):
 
 
 def prepare_play(args, model_paths=()):
-    """Seeding, threads and memory, the device, the arithmetic (args.bf16) and the game (choose_game) of the play
-    options; returns the device. Raises UserError for an unknown environment, a missing GPU or
-    --precision bf16 on hardware without it."""
+    """Seeding, threads and memory, the device, the arithmetic (args.bf16) and the game (choose_game)
+    of the play options; returns the device. Raises UserError for an unknown environment, a missing
+    GPU or --precision bf16 on hardware without it."""
     choose_game(args, model_paths)
     bot_common.seed_everything(args.seed)
     torch.set_num_threads(args.threads)

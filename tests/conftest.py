@@ -80,9 +80,8 @@ def run_here():
 # on a resume (the default 1000 would be most of a resume's time)
 CHEAP_NETWORK = ["--head", "qr", "--torso", "nature"]
 TINY = ["--threads", 1, *CHEAP_NETWORK, "--steps", 3200, "--buffer-size", 4000, "--learning-starts", 800,
-        "--num-envs", 4,
-        "--batch-size", 8, "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 100, "--log-every", 400,
-        "--epsilon-steps", 2000, "--moment-updates", 10]
+        "--num-envs", 4, "--batch-size", 8, "--eval-every", 1600, "--eval-games", 1, "--eval-max-steps", 100,
+        "--log-every", 400, "--epsilon-steps", 2000, "--moment-updates", 10]
 
 
 def tiny(**changes):
