@@ -701,6 +701,22 @@ def test_the_trainer_s_defaults_are_the_one_night_recipe():
     assert defaults.schedules["learning_rate"][1][0] < shipped.schedules["learning_rate"][1][0]
 
 
+def test_the_one_night_network_in_the_tree_is_that_recipe_s_within_its_hours():
+    """models/one-night's network, which README's "Train your own" scores, was trained by the
+    one-night recipe within its 8 hours, and its card holds the 100 games it was scored on."""
+    path = os.path.join(ROOT, "models", "one-night", "SpaceInvaders-v0.safetensors")
+    card = atari_model.read_card(path)
+    night = bot_6_train.parse_args(["--recipe", os.path.join(ROOT, "recipes", "one-night.json")])
+    trained = card["training_options"]
+    differ = {key for key, value in options.run_options(night).items() if trained[key] != value}
+    # the rate is a schedule (the card keeps its last value); keeping the buffer on the disk is not learning
+    assert differ <= {"learning_rate", "keep_replay"}
+    assert card["learning_rate_schedule"] == night.schedules["learning_rate"]
+    assert 0 < card["training_hours"] <= night.hours and card["trained_steps"] <= night.steps
+    assert card["network"] == atari_model.load_model(path).config()
+    assert card["score"]["games"] == 100 and card["score"]["epsilon"] == 0.01
+
+
 @pytest.mark.parametrize("teacher_head", ["qr", "iqn"])
 def test_a_student_learns_the_teacher_s_quantiles_not_the_rewards(tmp_path, teacher_head):
     """--teacher MODEL: on replayed states the student's quantiles of every action move to the
