@@ -711,7 +711,9 @@ def test_the_one_night_network_in_the_tree_is_that_recipe_s_within_its_hours():
     differ = {key for key, value in options.run_options(night).items() if trained[key] != value}
     # the rate is a schedule (the card keeps its last value); keeping the buffer on the disk is not learning
     assert differ <= {"learning_rate", "keep_replay"}
-    assert card["learning_rate_schedule"] == night.schedules["learning_rate"]
+    # the card names the rates it trained with: the recipe's schedule up to its step
+    reached = [entry for entry in night.schedules["learning_rate"] if entry[0] <= card["trained_steps"]]
+    assert card["learning_rate_schedule"] == reached
     assert 0 < card["training_hours"] <= night.hours and card["trained_steps"] <= night.steps
     assert card["network"] == atari_model.load_model(path).config()
     assert card["score"]["games"] == 100 and card["score"]["epsilon"] == 0.01
