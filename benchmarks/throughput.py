@@ -5,8 +5,8 @@
 
 1. The trainer at CleanRL's replay ratio (a batch of 32 every 4 environment steps, 8 games):
    `bot_6_train.py --steps 26000 --learning-starts 2000 --train-every 4 --batch-size 32
-   --buffer-size 50000 --eval-every 1000000 --log-every 2000`, the median steps_per_s of its
-   log rows past step 6000.
+   --buffer-size 50000 --eval-every 1000000 --log-every 2000 --head qr --torso nature`, the median
+   steps_per_s of its log rows past step 6000.
 2. `bot_6_dqn.py`'s 10 default games in frames per second, beside a plain loop of random actions
    over the same games' environment, `SpaceInvaders-v0`, on the last-frame screen (the plain
    environment) and on the averaged screen that the shipped network sees (ALE's colour averaging
@@ -34,12 +34,18 @@ import atari_model  # noqa: E402
 
 TRAINER = ["--steps", "26000", "--learning-starts", "2000", "--train-every", "4", "--batch-size", "32",
            "--buffer-size", "50000", "--eval-every", "1000000", "--log-every", "2000"]
+# the Nature torso of CleanRL's network, with the trainer's cheaper head; named, since the trainer's
+# defaults are one recipe's and may change (a trainer from before --torso had the Nature torso only)
+NETWORK = ["--head", "qr", "--torso", "nature"]
 
 
 def trainer_speed(script):
     """Median steps/s of the trainer's log rows past step 6000 (the first rows hold no learning)."""
+    folder = os.path.dirname(script)
+    usage = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True, cwd=folder)
+    network = NETWORK if "--torso" in usage.stdout else NETWORK[:2]
     with tempfile.TemporaryDirectory() as out:
-        subprocess.run([sys.executable, script, "--out", out, *TRAINER], check=True, cwd=os.path.dirname(script),
+        subprocess.run([sys.executable, script, "--out", out, *TRAINER, *network], check=True, cwd=folder,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         with open(os.path.join(out, "train_log.csv"), newline="") as f:
             speeds = [float(r["steps_per_s"]) for r in csv.DictReader(f) if int(r["step"]) > 6000]
