@@ -34,8 +34,8 @@ def iqn(n):
 
 # each row names its head and torso: the trainer's defaults are one recipe's and may change
 QR, NATURE, IMPALA = ["--head", "qr"], ["--torso", "nature"], ["--torso", "impala"]
-NETWORKS = [("qr, 50 quantiles", QR + NATURE)] + [(f"iqn, N = N' = {n}", iqn(n) + NATURE) for n in (8, 16, 32, 64)] + [
-    ("qr, impala torso", QR + IMPALA), ("iqn 8, impala torso", iqn(8) + IMPALA)]
+NETWORKS = ([("qr, 50 quantiles", QR + NATURE)] + [(f"iqn, N = N' = {n}", iqn(n) + NATURE) for n in (8, 16, 32, 64)]
+            + [("qr, impala torso", QR + IMPALA), ("iqn 8, impala torso", iqn(8) + IMPALA)])
 STUDENTS = [("qr student, nature", QR + NATURE), ("iqn 8 student, nature", iqn(8) + NATURE),
             ("qr student, impala-half", QR + ["--torso", "impala-half"])]
 
