@@ -33,11 +33,12 @@ def iqn(n):
 
 
 # each row names its head and torso: the trainer's defaults are one recipe's and may change
-QR, NATURE, IMPALA = ["--head", "qr"], ["--torso", "nature"], ["--torso", "impala"]
+QR, NATURE = ["--head", "qr"], ["--torso", "nature"]
+IMPALA, IMPALA_HALF = ["--torso", "impala"], ["--torso", "impala-half"]
 NETWORKS = ([("qr, 50 quantiles", QR + NATURE)] + [(f"iqn, N = N' = {n}", iqn(n) + NATURE) for n in (8, 16, 32, 64)]
             + [("qr, impala torso", QR + IMPALA), ("iqn 8, impala torso", iqn(8) + IMPALA)])
 STUDENTS = [("qr student, nature", QR + NATURE), ("iqn 8 student, nature", iqn(8) + NATURE),
-            ("qr student, impala-half", QR + ["--torso", "impala-half"])]
+            ("qr student, impala-half", QR + IMPALA_HALF)]
 
 
 def filled_replay(rng, n_envs=8, steps=2000, buffer_class=bot_6_train.ReplayBuffer):
