@@ -5,18 +5,16 @@ The tutorial's two fixes for deep Q-learning are the core of this file:
 * a replay buffer: learn from random past transitions, not from the stream of nearly identical
   consecutive frames (`ReplayBuffer`);
 * a target network: a frozen copy of the network computes the labels, refreshed every
-  TARGET_UPDATE updates, so that each update does not chase its own moving target (`Learner`).
+  --target-update updates, so that each update does not chase its own moving target (`Learner`).
 
 The network predicts the distribution of the return, not only its mean: quantiles of it, at N
 fixed fractions (QR-DQN, `--head qr`) or at fractions drawn anew for every update (IQN, `--head
 iqn`); Q(s, a) is the mean of the quantiles. It reads in this order: the hyperparameters; the
 networks; the games, which turn each step into a transition; the replay buffer, which stores and
 samples them (n-step returns); the target and the loss; the learner, which acts and takes one
-gradient step; the loop in `train`. The machinery around it (the command line and recipes,
-prioritized replay, checkpoints, logs, evaluations and model files) lives in `training/`.
-
-Training plays `SpaceInvaders-v0`, the environment bot_6 plays (sticky actions 0.25, 2-4 frames
-per step), with the preprocessing of atari_model.
+gradient step; the loop in `train`. The variants (prioritized replay, Munchausen's target,
+distillation) and the machinery around it (the command line and recipes, checkpoints, logs,
+evaluations and model files) live in `training/`.
 """
 
 import collections
@@ -28,50 +26,64 @@ import numpy as np
 import torch
 
 import atari_model
+import bot_6_dqn
 import bot_common
-from training import checkpoint, distill, models, options, prioritized_replay, replay_file
-from training.records import Records, crossed
+from training import checkpoint, model_files, options, prioritized_replay, replay_file
+from training.options import Option
+from training.supervisor import Supervisor, crossed
 
-# --- hyperparameters (each is also an option: --learning-rate, --n-step, ...) ---------------------
-STEPS = 4_500_000  # environment steps (agent decisions) in all, about 3 emulator frames each ...
-HOURS = 8.0  # ... or stop after this many hours of training in all (one night; none: no limit)
-NUM_ENVS = 8  # games played side by side while collecting experience
-BUFFER_SIZE = 1_000_000  # transitions kept for replay (7 KB each: one 84x84 frame and a few bytes)
-LEARNING_STARTS = 20_000  # environment steps stored (after each start or resume) before learning
-BATCH_SIZE = 64  # transitions per gradient update
-TRAIN_EVERY = 16  # environment steps per gradient update: each transition is replayed 4 times
-LEARNING_RATE = [[0, 1e-4], [3_500_000, 2.5e-5]]  # Adam's, [step, rate]: lower for the last hours
-ADAM_EPS = 0.01 / 64  # Adam's epsilon as in the QR-DQN paper: 0.01 / batch size
-MAX_GRAD_NORM = 10.0  # gradients are clipped to this norm
-GAMMA = 0.99  # discount factor
-N_STEP = 3  # steps of real reward before bootstrapping from the target network
-TARGET_UPDATE = 1000  # gradient updates between copies of the online network into the target
-DOUBLE_Q = "off"  # "on": the online network picks the next action a*, the target network values it
-MUNCHAUSEN = "off"  # "on": Munchausen's target (Vieillard et al. 2020), below in Learner.learn
-MUNCHAUSEN_ALPHA, MUNCHAUSEN_TAU = 0.9, 0.03  # munchausen: its bonus' scale; the policy's temperature
-TEACHER = None  # a model file: learn its quantiles instead of the rewards' (distillation, training/distill.py)
-HEAD = "iqn"  # "qr": N quantiles at fixed fractions (QR-DQN); "iqn": at sampled fractions (IQN)
-TORSO = "impala"  # the convolutions: "nature" (3 layers), "impala" (15, residual; about 9x the cost) or "impala-half"
-N_QUANTILES = 50  # qr: quantiles of the return per action
-N_TAUS, N_TARGET_TAUS = 8, 8  # iqn: fractions drawn per update for the online (N) and target (N') quantiles
-N_ACT_TAUS = 32  # iqn: evenly spaced fractions whose quantiles' mean is Q(s, a) when acting (K)
-EMBEDDING_DIM = 64  # iqn: cosines cos(pi i tau), i = 0..63, that embed a fraction
-EPSILON_START, EPSILON_END = 1.0, 0.01  # exploration: probability of a random action ...
-EPSILON_STEPS = 250_000  # ... decayed linearly over this many environment steps
-SCREEN = "average"  # what the network sees of a step: the mean of its last two frames (lasers blink)
-REPLAY = "uniform"  # "uniform", or "prioritized" by each transition's last loss (training/prioritized_replay)
-PRIORITY_EXPONENT = 0.5  # prioritized: P(i) in proportion to loss_i^alpha (0: uniform) ...
-IMPORTANCE_EXPONENT = 0.5  # ... and each loss weighed by P(i)^-beta (1: unbiased), as in Dopamine's Rainbow
-MOMENT_UPDATES = 1000  # on --resume: replayed batches at learning rate 0 that re-estimate Adam's moments
-REFILL = None  # on --resume: steps stored in the emptied replay buffer before learning (None: LEARNING_STARTS)
-KEEP_REPLAY = "off"  # "on": a stop writes the replay buffer to OUT/replay/ (7 GB when full), --resume reads it back
-EVAL_EVERY = 250_000  # environment steps between evaluations on the play environment
-EVAL_GAMES = 16  # full games per evaluation: scores vary by hundreds from game to game, so fewer is noise
-EVAL_MAX_STEPS = None  # agent steps after which an evaluation game is cut short (None: play it out)
-LOG_EVERY = 10_000  # environment steps between rows of train_log.csv
-CHECKPOINT_MINUTES = 5.0  # minutes between checkpoints
-OUT_DIR = "models"
-MODEL_NAME = None  # the best model is written as OUT_DIR/MODEL_NAME.safetensors (None: the game's id)
+sys.modules.setdefault("bot_6_train", sys.modules[__name__])  # run as a script: the variants subclass this module
+
+# --- hyperparameters: each declared once (name, default, type or values, what --resume does, meaning) ---
+# Each is an option (--learning-rate) and a recipe's key ("learning_rate"); on --resume a "fixed" one is kept,
+# an "adjustable" one may be given anew, a "scheduled" one ([[step, value], ...]) may change from the resume's
+# step on (training/options.py, which makes the command line, recipes and docs/training.md's table from them).
+count, count0, real, share = (bot_common.positive_int, bot_common.non_negative_int, bot_common.positive_float,
+                              bot_common.probability)
+HYPERPARAMETERS = (
+    Option("steps", 4_500_000, count, "adjustable", "environment steps (agent decisions) in all ..."),
+    Option("hours", 8.0, options.hours_limit, "adjustable", "... or stop after these training hours (none: no limit)"),
+    Option("env", bot_6_dqn.ENV_ID, str, "fixed", "Atari game to train and evaluate on (bot_6's: sticky actions)"),
+    Option("seed", 0, bot_common.seed_int, "fixed", "seed for every random number generator"),
+    Option("num_envs", 8, count, "fixed", "games played side by side while collecting experience"),
+    Option("screen", "average", tuple(sorted(atari_model.SCREENS)), "scheduled", "what the network sees of a step: "
+           "the mean of its last two frames (lasers blink) or the last", label=("screen", "{} screen")),
+    Option("buffer_size", 1_000_000, count, "fixed", "transitions kept for replay (7 KB each: one 84x84 frame)"),
+    Option("learning_starts", 20_000, count0, "fixed", "environment steps stored before learning"),
+    Option("batch_size", 64, count, "fixed", "transitions per gradient update"),
+    Option("train_every", 16, count, "scheduled", "environment steps per gradient update: each transition is "
+           "replayed 4 times", label=("steps per update", "1 update per {:d} steps")),
+    Option("learning_rate", [[0, 1e-4], [3_500_000, 2.5e-5]], real, "scheduled", "Adam's, lower for the last hours",
+           label=("learning rate", "lr {:g}")),
+    Option("adam_eps", 0.01 / 64, real, "fixed", "Adam's epsilon, as in the QR-DQN paper: 0.01 / batch size"),
+    Option("max_grad_norm", 10.0, real, "fixed", "gradients are clipped to this norm"),
+    Option("gamma", 0.99, share, "fixed", "discount factor"),
+    Option("n_step", 3, count, "fixed", "steps of real reward before bootstrapping from the target network"),
+    Option("target_update", 1000, count, "fixed", "updates between copies of the online network into the target"),
+    Option("double_q", "off", ("off", "on"), "scheduled", "on: the online network picks a*, the target values it",
+           label=("double Q", "double Q {}")),
+    Option("head", "iqn", tuple(sorted(atari_model.HEADS)), "fixed", "qr: N quantiles at fixed fractions (QR-DQN); "
+           "iqn: at sampled fractions (IQN)"),
+    Option("torso", "impala", tuple(atari_model.TORSOS), "fixed", "the convolutions: the Nature DQN's 3, IMPALA's 15 "
+           "(residual; about 9 times the cost) or those at half the channels"),
+    Option("n_quantiles", 50, count, "fixed", "qr: quantiles of the return per action"),
+    Option("n_taus", 8, count, "fixed", "iqn: fractions drawn per update for the online network's quantiles (N)"),
+    Option("n_target_taus", 8, count, "fixed", "iqn: fractions drawn per update for the target's (N')"),
+    Option("n_act_taus", 32, count, "fixed", "iqn: evenly spaced fractions whose mean is Q(s, a) when acting (K)"),
+    Option("embedding_dim", 64, count, "fixed", "iqn: cosines cos(pi i tau), i = 0..63, that embed a fraction"),
+    Option("epsilon_start", 1.0, share, "fixed", "exploration: the probability of a random action at first ..."),
+    Option("epsilon_end", 0.01, share, "fixed", "... and at the end ..."),
+    Option("epsilon_steps", 250_000, count, "fixed", "... of a linear decay over this many environment steps"),
+    Option("checkpoint_minutes", 5.0, real, "command", "minutes between checkpoints"),
+    Option("moment_updates", 1000, count, "adjustable", "on --resume: batches that re-estimate missing Adam moments"),
+    Option("refill", None, count0, "adjustable", "on --resume: steps stored before learning (none: --learning-starts)"),
+    Option("keep_replay", "off", ("off", "on"), "adjustable", "on: keep the buffer in OUT/replay/ across stops"),
+    Option("eval_every", 250_000, count, "adjustable", "environment steps between evaluations"),
+    Option("eval_games", 16, count, "adjustable", "full games per evaluation: scores vary by hundreds a game"),
+    Option("eval_max_steps", None, count, "adjustable", "agent steps after which an evaluation game is cut short"),
+    Option("log_every", 10_000, count, "adjustable", "environment steps between rows of train_log.csv"),
+    Option("model_name", None, str, "adjustable", "file name of the best model (none: the game's id)"),
+)
 
 
 # --- 1. the networks (atari_model.py) -------------------------------------------------------------
@@ -220,8 +232,9 @@ class ReplayBuffer:
             found += int(valid.sum())
         return self.batch(*(np.concatenate(part)[:batch_size] for part in zip(*drawn)))
 
-    def update_priorities(self, where, losses):
-        """Uniform replay has no priorities to learn (prioritized replay wraps this buffer)."""
+    def mean_loss(self, batch, losses):
+        """The batch's loss: the mean of its transitions' (prioritized replay weighs them instead)."""
+        return losses.mean()
 
 
 # what replay hands the learner: n-step transitions, importance weights (None: alike), where they lie
@@ -229,10 +242,9 @@ Batch = collections.namedtuple("Batch", "states actions returns discounts next_s
 
 
 def make_replay(args, rng, kept_for=None):
-    """The buffer, drawing uniformly or (--replay prioritized) by priority (training/prioritized_replay.py),
-    and how many transitions it holds: kept_for, the progress of a resume with --keep-replay on, reads
-    back the buffer of its last stop (training/replay_file.py)."""
-    storage = distill.labelled(ReplayBuffer, args)(args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
+    """The buffer, drawing uniformly or by priority (training/prioritized_replay.py), and how many transitions it
+    holds: kept_for, the progress of a resume with --keep-replay on, reads its last stop's (training/replay_file.py)."""
+    storage = variant(args)[1](args.num_envs, args.buffer_size, args.n_step, args.gamma, rng)
     kept = replay_file.load(args.out, storage, kept_for) if kept_for is not None else 0
     return prioritized_replay.drawing(storage, args), kept
 
@@ -276,8 +288,6 @@ class Learner:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=args.learning_rate, eps=args.adam_eps,
                                           fused=True)
         self.updates = 0
-        self.moments_missing = False  # a resume from a checkpoint that keeps no Adam moments sets it
-        self.stop_requested = lambda: False  # train() points it at Ctrl-C and SIGTERM, which cut re-estimating short
 
     def act(self, stacks, epsilon, rng):
         """Epsilon-greedy actions for a batch of frame stacks: argmax_a Q(s, a), or a random one."""
@@ -294,16 +304,9 @@ class Learner:
         Target samples, from the target network at N' fractions tau'_j:
             y_j = G + g^n Z_tau'_j(s', a*),   a* = argmax_a' Q_target(s', a')
         (with --double-q on, a* = argmax_a' Q_online(s', a')), g^n = 0 where the n steps end the
-        game or a life. With --munchausen on, the policy pi = softmax(Q_target / tau) gives instead
-
-            y_j = G + alpha tau max(log pi(a|s), -1) + g^n sum_a' pi(a'|s') (Z_tau'_j(s', a') - tau log pi(a'|s')).
-
-        The online network's quantiles Z_tau_i(s, a) at N fractions tau_i are fitted to them with
-        the quantile Huber loss. With prioritized replay each transition's loss is weighed by its
-        importance weight, and becomes its new priority.
+        game or a life. The online network's quantiles Z_tau_i(s, a) at N fractions tau_i are fitted
+        to them with the quantile Huber loss.
         """
-        if self.moments_missing:  # a resume from a checkpoint that keeps none (training/checkpoint.py)
-            checkpoint.estimate_moments(self, replay)
         loss = self.gradient_step(replay)
         self.updates += 1
         if self.updates % self.args.target_update == 0:
@@ -314,9 +317,7 @@ class Learner:
         """The loss of one replayed batch, and one step of Adam on it."""
         batch = replay.sample(self.args.batch_size)
         to = lambda a: torch.from_numpy(a).to(self.device)
-        losses = self.losses(batch, to)
-        loss = losses.mean() if batch.weights is None else (to(batch.weights) * losses).mean()
-        replay.update_priorities(batch.where, losses.detach())
+        loss = replay.mean_loss(batch, self.losses(batch, to))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.args.max_grad_norm)
@@ -325,34 +326,23 @@ class Learner:
 
     def losses(self, batch, to):
         """Each transition's quantile Huber loss, [B], against its target samples y_j (learn)."""
-        returns, discounts = to(batch.returns)[:, None], to(batch.discounts)[:, None]
-        size = len(batch.actions)
         with self.autocast():
             with torch.no_grad():
-                next_states = to(batch.next_states)
-                next_quantiles = self.target(next_states, self.target.fractions(size, self.args.n_target_taus)).float()
-                target = returns + discounts * self.next_samples(next_states, next_quantiles)
-                if self.args.munchausen == "on":
-                    target = target + self.munchausen_bonus(to(batch.states), to(batch.actions))
-            taus = self.online.fractions(size, self.args.n_taus)
+                target = self.target_samples(batch, to)
+            taus = self.online.fractions(len(batch.actions), self.args.n_taus)
             predicted = of_action(self.online(to(batch.states), taus).float(), to(batch.actions))
         return quantile_huber_loss(predicted, target, taus)
 
-    def next_samples(self, next_states, next_quantiles):
-        """The target's samples at s', [B, N']: those of a*, the target network's greedy action (with
-        --double-q on, the online one's), or with --munchausen on the soft value over pi(.|s')."""
-        if self.args.munchausen == "on":
-            log_pi = torch.log_softmax(next_quantiles.mean(dim=2) / self.args.munchausen_tau, dim=1)[:, :, None]
-            return (log_pi.exp() * (next_quantiles - self.args.munchausen_tau * log_pi)).sum(dim=1)
-        if self.args.double_q == "on":
-            return of_action(next_quantiles, self.online.q_values(next_states).argmax(dim=1))
-        return of_action(next_quantiles, next_quantiles.mean(dim=2).argmax(dim=1))
-
-    def munchausen_bonus(self, states, actions):
-        """alpha tau max(log pi(a|s), -1), [B, 1]: the target network's log-policy of the action taken."""
-        fractions = self.target.fractions(len(actions), self.args.n_target_taus)
-        log_pi = torch.log_softmax(self.target(states, fractions).float().mean(dim=2) / self.args.munchausen_tau, dim=1)
-        return self.args.munchausen_alpha * self.args.munchausen_tau * log_pi.gather(1, actions[:, None]).clamp(-1.0)
+    def target_samples(self, batch, to):
+        """y_j = G + g^n Z_tau'_j(s', a*) at N' fractions drawn for the target network, [B, N']."""
+        next_states = to(batch.next_states)
+        next_quantiles = self.target(next_states, self.target.fractions(len(batch.actions), self.args.n_target_taus))
+        next_quantiles = next_quantiles.float()
+        if self.args.double_q == "on":  # the online network chooses a*, the target values it
+            best = self.online.q_values(next_states).argmax(dim=1)
+        else:
+            best = next_quantiles.mean(dim=2).argmax(dim=1)
+        return to(batch.returns)[:, None] + to(batch.discounts)[:, None] * of_action(next_quantiles, best)
 
     def autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.bf16)
@@ -360,28 +350,27 @@ class Learner:
 
 # --- 6. the loop ----------------------------------------------------------------------------------
 
-def epsilon_at(step, args):  # from EPSILON_START to EPSILON_END over EPSILON_STEPS, linearly
+def epsilon_at(step, args):  # from --epsilon-start to --epsilon-end over --epsilon-steps, linearly
     return args.epsilon_start + min(step / args.epsilon_steps, 1.0) * (args.epsilon_end - args.epsilon_start)
 
 
 def train(args):
     """Train on args.env; return the path of the best model.
 
-    Order of steps: (1) seed and build everything, or restore it from the checkpoint; (2) each vector
-    step: follow the schedules, act epsilon-greedily, step the games and store the transitions; once the
-    buffer holds LEARNING_STARTS new transitions (--refill on a resume), one gradient update every
-    TRAIN_EVERY steps (the target network copied every TARGET_UPDATE updates); (3) logs every LOG_EVERY
-    steps, an evaluation every EVAL_EVERY, a checkpoint every CHECKPOINT_MINUTES; (4) at the end, or on
-    Ctrl-C / SIGTERM, a last checkpoint (and with --keep-replay on, the replay buffer beside it).
+    Order of steps: (1) seed and build everything, or restore it from the checkpoint; (2) each vector step:
+    follow the schedules, act epsilon-greedily, step the games and store the transitions; once the buffer
+    holds --learning-starts new transitions (--refill on a resume), one gradient update every --train-every
+    steps (the target copied every --target-update updates); (3) logs, evaluations and checkpoints as their
+    options say; (4) at the end, or on Ctrl-C / SIGTERM, a last checkpoint (--keep-replay on: and the buffer).
     """
     device = atari_model.pick_device(args.device)
     args.bf16 = atari_model.use_bf16(args.precision, device)
     torch.set_num_threads(args.threads)
     atari_model.keep_freed_memory()  # each update reuses the memory the last one freed: no page faults
     learner, games, replay, progress, rng, fill = start(args, device)  # (1)
-    records = Records(args, progress, learner, rng, device)  # logs, evaluations, checkpoints; notes Ctrl-C
+    supervisor = Supervisor(args, progress, learner, rng, device)  # logs, evaluations, checkpoints; notes Ctrl-C
     try:
-        while progress["step"] < args.steps and not records.stopping and not records.out_of_time():  # (2)
+        while progress["step"] < args.steps and not supervisor.stopping and not supervisor.out_of_time():  # (2)
             replay = options.follow_schedules(args, progress, learner, games, replay, rng)
             epsilon = epsilon_at(progress["step"], args)
             actions = learner.act(games.stack.frames, epsilon, rng)
@@ -391,18 +380,18 @@ def train(args):
             progress["step"] += args.num_envs
             losses = []
             if replay.size * args.num_envs >= fill and replay.can_sample():
-                # one update per TRAIN_EVERY steps, whatever the number of games
+                # one update per --train-every steps, whatever the number of games
                 updates = crossed(progress["step"], args.num_envs, args.train_every)
                 losses = [learner.learn(replay) for _ in range(updates)]
-            records.step(epsilon, ended_scores, losses)  # (3)
+            supervisor.step(epsilon, ended_scores, losses)  # (3)
     finally:
         games.envs.close()
-        if records.close() and args.keep_replay == "on":  # (4): a last checkpoint was written
+        if supervisor.close() and args.keep_replay == "on":  # (4): a last checkpoint was written
             replay_file.save(args.out, replay, progress)
-        records.release_signals()
-    if records.stopping:
+        supervisor.release_signals()
+    if supervisor.stopping:
         raise KeyboardInterrupt(progress["step"])
-    return records.best_model()
+    return supervisor.best_model()
 
 
 def start(args, device):
@@ -412,16 +401,25 @@ def start(args, device):
     replay_file.check_room(args.out, args.buffer_size, args.keep_replay)  # before hours of filling it
     rng = bot_common.seed_everything(args.seed)
     games = TrainingGames(args.env, args.num_envs, args.screen)
-    learning = distill.student(Learner, quantile_huber_loss) if args.teacher else Learner  # (training/distill.py)
-    learner = learning(games.n_actions, args, device)
+    learner = variant(args)[0](games.n_actions, args, device)
     progress = checkpoint.restore(state, learner, rng, args)
     progress["starts"] += 1
     replay, kept = make_replay(args, rng, progress if state is not None and args.keep_replay == "on" else None)
     games.start(args.seed + 1000 * (progress["starts"] - 1))
-    # learning waits for this many new transitions (--refill: on a resume only), never more than the buffer holds
-    refill = args.refill if state is not None else None
+    refill = args.refill if state is not None else None  # the new transitions learning waits for, at most a buffer
     fill = min(max(args.learning_starts, refill or 0), replay.capacity * args.num_envs)
     return learner, games, replay, progress, rng, 0 if kept else fill
+
+
+def variant(args):
+    """The learner's and the buffer's classes: this file's, or a variant's subclasses (each in its own module)."""
+    if args.teacher:  # distillation: the teacher's quantiles are the targets
+        from training import distill
+        return distill.Student, distill.TeacherLabels
+    if args.munchausen == "on":
+        from training import munchausen
+        return munchausen.MunchausenLearner, ReplayBuffer
+    return Learner, ReplayBuffer
 
 
 def parse_args(argv=None):
@@ -434,8 +432,9 @@ def main(argv=None):
     try:
         args = parse_args(argv)
         bot_common.check_env_id(args.env)
-        if args.average or args.export:  # write one network and exit (training/models.py)
-            print(f"wrote {models.export_average(args) if args.average else models.export_last(args, build_network)}")
+        if args.average or args.export:  # write one network and exit (training/model_files.py)
+            written = model_files.export_average(args) if args.average else model_files.export_last(args, build_network)
+            print(f"wrote {written}")
             return
         model = train(args)
     except bot_common.UserError as error:
@@ -447,4 +446,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    bot_common.quit_quietly_when_output_closes()
     main()

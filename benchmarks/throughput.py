@@ -39,16 +39,17 @@ TRAINER = ["--steps", "26000", "--learning-starts", "2000", "--train-every", "4"
 NETWORK = ["--head", "qr", "--torso", "nature"]
 
 
-def trainer_speed(script):
-    """Median steps/s of the trainer's log rows past step 6000 (the first rows hold no learning)."""
+def trainer_speed(script, changes=(), past=6000):
+    """Median steps/s of the trainer's log rows past step `past` (the first rows hold no learning);
+    changes: options that replace TRAINER's (a test runs it small)."""
     folder = os.path.dirname(script)
     usage = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True, cwd=folder)
     network = NETWORK if "--torso" in usage.stdout else NETWORK[:2]
     with tempfile.TemporaryDirectory() as out:
-        subprocess.run([sys.executable, script, "--out", out, *TRAINER, *network], check=True, cwd=folder,
+        subprocess.run([sys.executable, script, "--out", out, *TRAINER, *network, *changes], check=True, cwd=folder,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         with open(os.path.join(out, "train_log.csv"), newline="") as f:
-            speeds = [float(r["steps_per_s"]) for r in csv.DictReader(f) if int(r["step"]) > 6000]
+            speeds = [float(r["steps_per_s"]) for r in csv.DictReader(f) if int(r["step"]) > past]
     return statistics.median(speeds)
 
 

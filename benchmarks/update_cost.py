@@ -8,7 +8,7 @@
                                                       # IQN (N' = 8) on the Nature and half-width IMPALA torsos
 
 Random frames in a replay buffer of 16,000 transitions; each figure is the mean over --repeats
-calls after 5 to warm up. A student's update is timed twice: with every replayed state new to the
+calls after up to 5 to warm up. A student's update is timed twice: with every replayed state new to the
 teacher, and with the teacher's quantiles of every state kept, as a run's buffer keeps them
 (training/distill.py), beside the teacher's pass over the 8 states that a step of 8 games stores.
 A run's update costs about the second plus the third times the states stored per update. Run it
@@ -51,7 +51,7 @@ def filled_replay(rng, n_envs=8, steps=2000, buffer_class=bot_6_train.ReplayBuff
 
 def labelled_replay(rng, student, n_envs=8, steps=64):
     """A distillation's buffer of 512 states, the teacher's quantiles of every one of them kept already."""
-    replay = filled_replay(rng, n_envs, steps, distill.labelled(bot_6_train.ReplayBuffer, student.args))
+    replay = filled_replay(rng, n_envs, steps, distill.TeacherLabels)
     games, slots = np.divmod(np.arange(n_envs * steps), steps)
     for rows in np.array_split(np.arange(len(games)), 8):
         where = games[rows], slots[rows]
@@ -60,7 +60,7 @@ def labelled_replay(rng, student, n_envs=8, steps=64):
 
 
 def timed(call, repeats):
-    for _ in range(5):
+    for _ in range(min(5, repeats)):
         call()
     start = time.perf_counter()
     for _ in range(repeats):
@@ -81,7 +81,7 @@ def main(argv=None):
     replay = filled_replay(rng)
     stacks = np.zeros((8, 4, 84, 84), np.uint8)
     teacher = ["--teacher", args.teacher, "--screen", atari_model.load_model(args.teacher).screen] if args.teacher else []
-    learning = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss) if args.teacher else bot_6_train.Learner
+    learning = distill.Student if args.teacher else bot_6_train.Learner
     for name, network in STUDENTS if args.teacher else NETWORKS:
         options = bot_6_train.parse_args(["--batch-size", str(args.batch_size), *network, *teacher])
         options.bf16 = atari_model.use_bf16(options.precision, torch.device("cpu"))

@@ -24,3 +24,28 @@ def test_each_update_cost_row_builds_the_head_and_torso_its_label_names():
 def test_the_trainer_s_speed_is_timed_on_cleanrl_s_torso():
     args = bot_6_train.parse_args(throughput.TRAINER + throughput.NETWORK)
     assert (args.head, args.torso, args.train_every, args.batch_size) == ("qr", "nature", 4, 32)
+
+
+# each benchmark, run small: it runs, and prints the figures it promises
+import play_speed  # noqa: E402
+
+
+def test_update_cost_times_every_network_it_names(capsys):
+    update_cost.main(["--batch-size", "2", "--repeats", "1", "--threads", "1"])
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(" update ")[0].strip() for line in lines] == [label for label, _ in update_cost.NETWORKS]
+    assert all(float(line.split(" ms")[0].split()[-1]) > 0 for line in lines)
+
+
+def test_play_speed_times_the_emulation_and_the_play(capsys):
+    play_speed.main(["--games", "2", "--steps", "30", "--threads", "1"])
+    alone, played, ratio = capsys.readouterr().out.splitlines()
+    assert alone.startswith("emulation alone, 2 games") and played.startswith("bot_6_dqn.play, 2 games, 1 threads")
+    assert float(ratio.split()[-1]) > 0
+
+
+def test_throughput_times_the_trainer_and_the_random_loop():
+    quick = ["--steps", "2400", "--learning-starts", "800", "--log-every", "400", "--batch-size", "4", "--threads", "1"]
+    assert throughput.trainer_speed(os.path.join(ROOT, "bot_6_train.py"), quick, past=1600) > 0
+    with_resets, steps_alone = throughput.random_loop("last", games=1)
+    assert 0 < with_resets < steps_alone

@@ -4,6 +4,7 @@ import argparse
 import csv
 import glob
 import json
+import math
 import os
 import signal
 import subprocess
@@ -20,7 +21,9 @@ import bot_common
 import conftest
 from conftest import ROOT
 from test_bot_6 import SHIPPED, play_lines
-from training import checkpoint, distill, logs, models, options
+from training import checkpoint, distill, logs, model_files, options
+
+DEFAULT = {option.name: option.default for option in bot_6_train.HYPERPARAMETERS}  # the declared defaults
 
 
 def read_rows(path):
@@ -125,9 +128,9 @@ def test_train_interrupt_resume_and_play(run_here, tmp_path):
 
 
 def test_training_is_deterministic(run_here, tmp_path):
-    """The same seed gives the same games, losses and weights (timing columns aside). Run with the
-    IQN head: besides the games, the exploration and the replay's samples that every head shares,
-    its sampled fractions must come from the seeded generator too."""
+    """The same seed gives the same games, losses and weights (timing columns aside), and another
+    seed other games. Run with the IQN head: besides the games, the exploration and the replay's
+    samples that every head shares, its sampled fractions must come from the seeded generator too."""
     short = ["--threads", 1, "--steps", 800, "--buffer-size", 2000, "--learning-starts", 400, "--num-envs", 4,
              "--batch-size", 8, "--eval-every", 800, "--eval-games", 1, "--eval-max-steps", 50, "--log-every", 400,
              "--epsilon-steps", 800, "--seed", 3, "--head", "iqn"]
@@ -142,6 +145,14 @@ def test_training_is_deterministic(run_here, tmp_path):
     assert rows_a == rows_b and any(r["loss"] for r in rows_a)
     assert state_a["progress"]["updates"] > 0
     assert all(torch.equal(state_a["online"][k], state_b["online"][k]) for k in state_a["online"])
+    # seed 4, up to the first row: other games (sticky actions and 2-4 frames a step are random: the
+    # emulator frames of 400 steps differ), another network
+    other = run_here("bot_6_train.py", "--out", tmp_path / "c", *short, "--seed", 4, "--steps", 400)
+    assert other.returncode == 0, other.stderr
+    [row] = read_rows(tmp_path / "c" / "train_log.csv")
+    assert row["step"] == rows_a[0]["step"] == "400" and row["frames"] != rows_a[0]["frames"]
+    state_c = read_checkpoint(tmp_path / "c")
+    assert not torch.equal(state_c["online"]["head.weight"], state_a["online"]["head.weight"])
 
 
 def test_resume_refills_the_buffer_before_learning(run_here, tmp_path):
@@ -238,19 +249,19 @@ def test_resume_keeps_the_run_options():
     state = {"options": options.run_options(saved),
              "progress": {"step": 500, **{k + "_schedule": saved.schedules[k] for k in options.SCHEDULED}}}
     args = bot_6_train.parse_args(["--eval-games", "32", "--learning-rate", "0.5", "--train-every", "4",
-                                   "--batch-size", str(bot_6_train.BATCH_SIZE), "--model-name", "best-since"])
+                                   "--batch-size", str(DEFAULT["batch_size"]), "--model-name", "best-since"])
     assert {"eval_games", "learning_rate", "train_every", "model_name", "batch_size"} <= args.explicit
-    options.restore(args, state)
+    options.from_checkpoint(args, state)
     assert (args.eval_games, args.learning_rate, args.train_every) == (32, 0.5, 4)
     assert args.schedules["learning_rate"] == [[0, 0.001], [500, 0.5]]
     assert args.model_name == "best-since"  # the shipped model's file stays as it is
-    assert args.batch_size == bot_6_train.BATCH_SIZE  # a run option given with its own value
+    assert args.batch_size == DEFAULT["batch_size"]  # a run option given with its own value
     with pytest.raises(bot_common.UserError, match="--batch-size 7 cannot change the run"):
-        options.restore(bot_6_train.parse_args(["--batch-size", "7"]), state)
+        options.from_checkpoint(bot_6_train.parse_args(["--batch-size", "7"]), state)
     args = bot_6_train.parse_args([])  # not given: the checkpoint's value, not the default
-    options.restore(args, state)
+    options.from_checkpoint(args, state)
     assert (args.eval_games, args.learning_rate, args.gamma) == (8, 0.001, 0.9)
-    assert args.eval_every == bot_6_train.EVAL_EVERY
+    assert args.eval_every == DEFAULT["eval_every"]
     assert args.model_name == "SpaceInvaders-v0"  # named after the run's game
     assert bot_6_train.parse_args(["--env", "Breakout-v0"]).model_name == "Breakout-v0"
 
@@ -272,6 +283,7 @@ def test_impala_torso_trains_resumes_and_plays(run_here, tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     resumed_state = read_checkpoint(out)
     assert resumed_state["progress"]["step"] == 1200 and resumed_state["options"]["torso"] == "impala"
+    every_layer_learned(state, resumed_state)  # after the resume: IMPALA's 15 convolutions too
     model = out / "SpaceInvaders-v0.safetensors"
     assert atari_model.read_card(str(model))["network"]["torso"] == "impala"
     play_lines(run_here("bot_6_dqn.py", "--model", model, "--episodes", 1, "--max-steps", 50), 1)
@@ -283,33 +295,33 @@ def test_games_that_end_between_a_log_row_and_a_stop_reach_the_next_row(run_here
     out = tmp_path / "run"
     # random play throughout, no learning, no evaluation (what is tested needs none of them), and no
     # row before the stop: every game so far is pending
-    tiny = conftest.tiny(steps=3600, log_every=4000, learning_starts=4000, epsilon_steps=100000, eval_every=100000)
+    tiny = conftest.tiny(steps=3996, log_every=4000, learning_starts=4000, epsilon_steps=100000, eval_every=100000)
     first = run_here("bot_6_train.py", "--out", out, *tiny)
     assert first.returncode == 0, first.stderr
     assert read_rows(out / "train_log.csv") == []
     progress = read_checkpoint(out)["progress"]
     pending = progress["window_scores"]
-    # 900 steps of each of 4 games: random play ends a game of Space Invaders in 390-1090 steps
+    # 999 steps of each of 4 games: random play ends a game of Space Invaders in 390-1090 steps
     assert progress["games"] >= 1 and len(pending) == progress["games"]
+    # one step of 4 new games to the row of step 4000: no game ends in it, so the row is the stopped run's games
     resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 4000)
     assert resumed.returncode == 0, resumed.stderr
     [row] = read_rows(out / "train_log.csv")
-    assert int(row["step"]) == 4000 and int(row["games"]) >= progress["games"]
-    assert float(row["score_min"]) <= min(pending) and float(row["score_max"]) >= max(pending)
-    if int(row["games"]) == progress["games"]:  # no game ended after the resume: the row is the stopped run's
-        assert float(row["score_mean"]) == round(float(np.mean(pending)), 1)
+    assert int(row["step"]) == 4000 and int(row["games"]) == progress["games"]
+    assert float(row["score_mean"]) == round(float(np.mean(pending)), 1)
+    assert float(row["score_min"]) == min(pending) and float(row["score_max"]) == max(pending)
     assert read_checkpoint(out)["progress"]["window_scores"] == []  # its last row reported everything
 
 
 def test_a_resume_on_another_machine_adds_a_point():
     args = argparse.Namespace(bf16=False)
     progress = {"step": 0}
-    here = models.note_machine(progress, args)
+    here = model_files.note_machine(progress, args)
     assert here.endswith(", float32") and progress["machines"] == [[0, here]]
     progress["step"] = 5000
-    assert models.note_machine(progress, args) == here and progress["machines"] == [[0, here]]
+    assert model_files.note_machine(progress, args) == here and progress["machines"] == [[0, here]]
     progress["machines"] = [[0, "2 CPU cores (another CPU), no GPU, bf16 autocast"]]  # as a checkpoint from elsewhere
-    models.note_machine(progress, args)
+    model_files.note_machine(progress, args)
     assert progress["machines"] == [[0, "2 CPU cores (another CPU), no GPU, bf16 autocast"], [5000, here]]
 
 
@@ -317,21 +329,21 @@ def test_a_resume_without_the_best_file_keeps_the_best_of_what_follows(tmp_path,
     """On a new disk the best network is gone, and the run's best evaluation (500) is of it: the
     file then keeps the best of the evaluations that follow, not the first of them alone."""
     args = argparse.Namespace(out=str(tmp_path), model_name="SpaceInvaders-v0")
-    best = models.best_model(args.out, args.model_name)
+    best = model_files.best_model(args.out, args.model_name)
     progress = {"evals": 3, "best_eval": 500.0}
-    models.note_missing_best(args, progress)
+    model_files.note_missing_best(args, progress)
     assert capsys.readouterr().err.startswith(f"note: {best} is not here")
     kept = []
     for mean in (100.0, 300.0, 200.0, 600.0, 550.0):
-        if models.keeps_as_best(mean, progress, best):
+        if model_files.keeps_as_best(mean, progress, best):
             kept.append(mean)
             open(best, "w").close()  # evaluate() copies the network there
     assert kept == [100.0, 300.0, 600.0] and progress["best_eval"] == 600.0
     # with the file there, a resume keeps the rule of the whole run: only a new best replaces it
     progress = {"evals": 3, "best_eval": 500.0}
-    models.note_missing_best(args, progress)
+    model_files.note_missing_best(args, progress)
     assert capsys.readouterr().err == ""
-    assert [models.keeps_as_best(mean, progress, best) for mean in (300.0, 700.0, 600.0)] == [False, True, False]
+    assert [model_files.keeps_as_best(mean, progress, best) for mean in (300.0, 700.0, 600.0)] == [False, True, False]
 
 
 def test_old_log_rows_get_the_scheduled_values(tmp_path):
@@ -385,28 +397,86 @@ class OneBatch:
     def sample(self, batch_size):
         return self.batch
 
-    def update_priorities(self, where, losses):
-        pass
+    def mean_loss(self, batch, losses):
+        return losses.mean()
+
+
+def learner_of(args, n_actions=6):
+    """The learner a run of these options trains, as bot_6_train.start builds it: the plain one,
+    or a variant's (Munchausen's target, a distillation's student)."""
+    args.bf16 = False
+    return bot_6_train.variant(args)[0](n_actions, args, torch.device("cpu"))
+
+
+def the_loss_falls_on_a_fixed_batch(flags, updates=20):
+    """The learner of a run of these options, on one batch again and again (at 10 times the default
+    rate, to see it in few updates): its loss falls to under half of where it began (the means of
+    the first and of the last 5 updates: IQN's fractions vary)."""
+    torch.manual_seed(0)
+    learner = learner_of(bot_6_train.parse_args([str(flag) for flag in flags] +
+                                                ["--batch-size", "4", "--learning-rate", "1e-3"]))
+    replay = OneBatch(returns=[1.0, -1.0, 0.5, 0.0], discounts=[0.0, 0.0, 0.5, 0.25])
+    losses = [learner.learn(replay) for _ in range(updates)]
+    assert all(np.isfinite(losses)) and np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5]), losses
+
+
+def every_layer_learned(before, after):
+    """Between two checkpoints every weight tensor of the network changed: the gradient reached
+    each layer, the first convolution included (Adam moves every weight whose gradient is not 0)."""
+    unchanged = [k for k, v in after["online"].items() if v.is_floating_point() and torch.equal(v, before["online"][k])]
+    assert after["progress"]["updates"] > before["progress"]["updates"] and unchanged == []
+
+
+def spread_target(target):
+    """Make the target network's quantile function Z_tau(s', a) = 2 (1 - cos(pi tau)) for every
+    state and action: from 0 to 4, its mean 2, symmetric about it. QR-DQN's at its fixed fractions
+    (the head's biases); IQN's at any fraction: every feature of the torso 1, the one embedding
+    feature that is not 0 1 - cos(pi tau), passed through one hidden unit to each action at weight 2."""
+    with torch.no_grad():
+        if target.head_kind == "qr":
+            target.head.weight.zero_()
+            fractions = atari_model.midpoint_fractions(target.n_quantiles, "cpu")
+            target.head.bias.copy_((2 * (1 - torch.cos(math.pi * fractions))).repeat(target.n_actions))
+            return
+        for layer in (target.torso[4], target.tau_embedding, target.hidden, target.head):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        target.torso[4].bias.fill_(1.0)  # the last convolution: every feature 1 after its ReLU
+        target.tau_embedding.weight[0, 1], target.tau_embedding.bias[0] = -1.0, 1.0  # 1 - cos(pi tau)
+        target.hidden.weight[0, 0] = 1.0
+        target.head.weight[:, 0] = 2.0
 
 
 @pytest.mark.parametrize("head", ["qr", "iqn"])
 def test_learning_fits_the_n_step_target(head):
-    """Each quantile of (s, a) moves to G + g^n Z_target(s', a*): with a target network whose
-    every quantile is 2, a transition that ends (g^n = 0) learns G, one that goes on G + 2 g^n."""
+    """Each quantile of (s, a) moves to the target's at its fraction, G + g^n Z_target(s', a*):
+    with a target network whose quantiles go from 0 to 4 (mean 2), a transition that ends (g^n = 0)
+    learns G at every fraction, one that goes on a mean of G + 2 g^n, its quantiles rising with
+    their fractions as the target's do, about g^n times as far apart."""
     torch.manual_seed(0)
-    args = bot_6_train.parse_args(["--head", head, "--n-quantiles", "3", "--learning-rate", "1e-3",
-                                   "--target-update", "1000000", "--batch-size", "4"])
-    args.bf16 = False
-    learner = bot_6_train.Learner(6, args, torch.device("cpu"))
-    with torch.no_grad():  # Z_target(s', a) = 2 for every action and fraction
-        learner.target.head.weight.zero_()
-        learner.target.head.bias.fill_(2.0)
+    args = bot_6_train.parse_args([*conftest.CHEAP_NETWORK, "--head", head, "--n-quantiles", "3",
+                                   "--learning-rate", "3e-3", "--target-update", "1000000", "--batch-size", "4"])
+    learner = learner_of(args)
+    spread_target(learner.target)
+    fractions = torch.tensor([[1 / 6, 1 / 2, 5 / 6]]).expand(4, -1)  # QR-DQN's three, for either head
     replay = OneBatch(returns=[1.0, -1.0, 0.5, 0.0], discounts=[0.0, 0.0, 0.5, 0.25])
-    for _ in range(300):
+    with torch.no_grad():
+        wanted = 2 * (1 - torch.cos(math.pi * fractions[0]))  # 0.27, 2, 3.73
+        torch.testing.assert_close(learner.target(torch.from_numpy(replay.batch.next_states), fractions),
+                                   wanted.expand(4, 6, 3))
+    for _ in range(100):
         learner.learn(replay)
     with torch.no_grad():
-        q = learner.online.q_values(torch.from_numpy(replay.batch.states))
-    np.testing.assert_allclose(q[torch.arange(4), torch.arange(4)].numpy(), [1.0, -1.0, 1.5, 0.5], atol=0.1)
+        states = torch.from_numpy(replay.batch.states)
+        q = learner.online.q_values(states)[torch.arange(4), torch.arange(4)]
+        quantiles = learner.online(states, fractions)[torch.arange(4), torch.arange(4)]  # [4, 3], each its action's
+    np.testing.assert_allclose(q.numpy(), [1.0, -1.0, 1.5, 0.5], atol=0.1)
+    np.testing.assert_allclose(quantiles[:, 1].numpy(), [1.0, -1.0, 1.5, 0.5], atol=0.2)  # the median
+    spread = quantiles[:, 2] - quantiles[:, 0]
+    assert (spread[:2].abs() < 0.25).all(), quantiles  # the game ended: one value
+    for b, discount in ((2, 0.5), (3, 0.25)):
+        assert quantiles[b, 0] < quantiles[b, 1] < quantiles[b, 2], quantiles  # in the target's order
+        assert 0.2 * discount * (wanted[2] - wanted[0]) < spread[b] <= discount * (wanted[2] - wanted[0]), quantiles
 
 
 def test_double_q_lets_the_online_network_pick_the_next_action():
@@ -423,28 +493,43 @@ def test_double_q_lets_the_online_network_pick_the_next_action():
         by_online = learner.online.q_values(next_states).argmax(dim=1)
         by_target = next_out.mean(dim=2).argmax(dim=1)
         assert not torch.equal(by_online, by_target)  # otherwise the test could not tell them apart
-        assert torch.equal(learner.next_samples(next_states, next_out), bot_6_train.of_action(next_out, by_target))
+        # with G = 0 and g^n = 1 the target samples are those of a*, Z(s', a*)
+        batch = bot_6_train.Batch(None, np.zeros(64, np.int64), np.zeros(64, np.float32), np.ones(64, np.float32),
+                                  next_states.numpy(), None, None)
+        to = lambda a: torch.from_numpy(a)
+        assert torch.equal(learner.target_samples(batch, to), bot_6_train.of_action(next_out, by_target))
         args.double_q = "on"
-        assert torch.equal(learner.next_samples(next_states, next_out), bot_6_train.of_action(next_out, by_online))
+        assert torch.equal(learner.target_samples(batch, to), bot_6_train.of_action(next_out, by_online))
 
 
 def test_munchausen_target_is_the_soft_value_plus_the_scaled_log_policy():
     """--munchausen on: y = G + alpha tau max(log pi(a|s), -1) + g^n sum_a' pi(a'|s') (Z(s', a') - tau log pi(a'|s')),
-    pi = softmax(Q_target / tau), computed here by hand for one transition."""
-    torch.manual_seed(0)
+    pi = softmax(Q_target / tau). A target network whose quantiles of the 4 actions are 2, 1.9, 0
+    and -1 on every state: pi and its logarithms are worked out here from those numbers, and the
+    learner's Q values of the batch move to the y they give."""
     args = bot_6_train.parse_args([*conftest.CHEAP_NETWORK, "--n-quantiles", "3", "--munchausen", "on",
-                                   "--munchausen-tau", "0.5"])
-    args.bf16 = False
-    learner = bot_6_train.Learner(2, args, torch.device("cpu"))
-    next_quantiles = torch.tensor([[[1.0, 2.0, 3.0], [0.0, 0.0, 3.0]]])  # Q(s', .) = 2 and 1
-    pi = torch.softmax(torch.tensor([2.0, 1.0]) / 0.5, dim=0)
-    soft = pi[0] * (next_quantiles[0, 0] - 0.5 * pi[0].log()) + pi[1] * (next_quantiles[0, 1] - 0.5 * pi[1].log())
-    assert torch.allclose(learner.next_samples(None, next_quantiles)[0], soft)
-    states, actions = torch.randint(0, 256, (4, 4, 84, 84), dtype=torch.uint8), torch.tensor([0, 1, 0, 1])
+                                   "--munchausen-alpha", "0.9", "--munchausen-tau", "0.5", "--learning-rate", "3e-3",
+                                   "--target-update", "1000000", "--batch-size", "4"])
+    torch.manual_seed(0)
+    learner = learner_of(args, n_actions=4)
+    values = [2.0, 1.9, 0.0, -1.0]
     with torch.no_grad():
-        log_pi = torch.log_softmax(learner.target.q_values(states) / 0.5, dim=1)[torch.arange(4), actions]
-        bonus = learner.munchausen_bonus(states, actions)[:, 0]
-    assert torch.allclose(bonus, 0.9 * 0.5 * log_pi.clamp(min=-1.0)) and (bonus <= 0).all()
+        learner.target.head.weight.zero_()
+        learner.target.head.bias.copy_(torch.tensor(values).repeat_interleave(3))  # every quantile of an action alike
+    # by hand: log pi(a) = Q(a) / tau - log sum_b exp(Q(b) / tau), tau = 0.5
+    normaliser = math.log(sum(math.exp(v / 0.5) for v in values))
+    log_pi = [v / 0.5 - normaliser for v in values]  # -0.61, -0.81, -4.61, -6.61
+    bonus = [0.9 * 0.5 * max(lp, -1.0) for lp in log_pi]  # -0.274, -0.364, -0.45, -0.45: the last two clipped
+    soft = sum(math.exp(lp) * (v - 0.5 * lp) for v, lp in zip(values, log_pi))  # E_pi Q + tau H(pi): 2.305
+    returns, discounts = [1.0, -1.0, 0.5, 0.0], [0.0, 0.0, 0.5, 0.25]
+    wanted = [g + bonus[a] + d * soft for a, (g, d) in enumerate(zip(returns, discounts))]  # action a in row a
+    assert [round(w, 3) for w in wanted] == [0.726, -1.364, 1.202, 0.126]
+    replay = OneBatch(returns=returns, discounts=discounts)
+    for _ in range(100):
+        learner.learn(replay)
+    with torch.no_grad():
+        q = learner.online.q_values(torch.from_numpy(replay.batch.states))[torch.arange(4), torch.arange(4)]
+    np.testing.assert_allclose(q.numpy(), wanted, atol=0.03)
 
 
 def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
@@ -452,11 +537,14 @@ def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
     while the screen, the replay and the choice of the next action may change."""
     out = tmp_path / "iqn"
     short = conftest.tiny(steps=1600)
-    first = run_here("bot_6_train.py", "--out", out, *short, "--head", "iqn", "--n-taus", 4, "--n-target-taus", 6,
-                "--n-act-taus", 8, "--embedding-dim", 16, "--screen", "last", "--munchausen", "on")
+    iqn = ["--head", "iqn", "--n-taus", 4, "--n-target-taus", 6, "--n-act-taus", 8, "--embedding-dim", 16,
+           "--screen", "last", "--munchausen", "on"]
+    first = run_here("bot_6_train.py", "--out", out, *short, *iqn)
     assert first.returncode == 0, first.stderr
     losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
-    assert losses and all(np.isfinite(losses))  # Munchausen's target trains
+    assert losses and all(np.isfinite(losses))
+    the_loss_falls_on_a_fixed_batch([*short, *iqn])  # Munchausen's target trains
+    before = read_checkpoint(out)
     resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2400, "--screen", "average",
                   "--replay", "prioritized", "--double-q", "on")
     assert resumed.returncode == 0, resumed.stderr
@@ -464,7 +552,8 @@ def test_train_iqn_resume_with_new_options_and_play(run_here, tmp_path):
     assert "replay uniform -> prioritized from step 1600" in resumed.stderr
     assert "double Q off -> on from step 1600" in resumed.stderr
     state = read_checkpoint(out)
-    assert state["options"]["head"] == "iqn" and state["progress"]["step"] == 2400 and state["progress"]["updates"] > 0
+    assert state["options"]["head"] == "iqn" and state["progress"]["step"] == 2400
+    every_layer_learned(before, state)  # it learned on after the resume
     assert state["options"]["munchausen"] == "on"  # a run option, kept on --resume
     assert state["progress"]["screen_schedule"] == [[0, "last"], [1600, "average"]]
     assert state["progress"]["replay_schedule"] == [[0, "uniform"], [1600, "prioritized"]]
@@ -541,6 +630,8 @@ def test_every_committed_recipe_reads(path):
     for key, value in recipe["options"].items():
         if key in options.SCHEDULED and isinstance(value, list):
             assert args.schedules[key] == value and getattr(args, key) == value[0][1]
+        elif key == "model_name" and value is None:  # the best network is named after its game
+            assert args.model_name == args.env
         else:
             assert getattr(args, key) == value
 
@@ -579,11 +670,11 @@ def test_an_earlier_format_still_resumes(run_here, tiny_run, tmp_path):
     state = read_checkpoint(out)
     # the same run, written as an earlier version wrote it
     args = bot_6_train.parse_args([])
-    options.restore(args, state, renew=False)
+    options.from_checkpoint(args, state, renew=False)
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     checkpoint.restore_learner(learner, state)
-    learner.moments_missing = False
+    vars(learner).pop("learn", None)  # no re-estimating of Adam's moments: this test keeps its own
     learner.learn(OneBatch(returns=[1.0, -1.0, 0.5, 0.0], discounts=[0.0, 0.0, 0.5, 0.25]))  # moments to keep
     with torch.no_grad():
         for p in learner.target.parameters():
@@ -665,26 +756,6 @@ def test_the_trainer_stays_a_lesson_of_at_most_450_lines():
         assert len(f.read().splitlines()) <= 450
 
 
-def test_every_recipe_names_every_option_that_shapes_its_run():
-    """A recipe replays its run whatever the trainer's defaults become: it names each option of the
-    run but those of how the run is logged, named and resumed, and those its head does not use. Its
-    hours too: a run without a limit says so with null, which stays null under a default of 8 hours."""
-    import glob
-
-    not_shaping = {"model_name", "refill", "moment_updates", "log_every", "keep_replay"}
-    unused = {"qr": {"n_taus", "n_target_taus", "n_act_taus", "embedding_dim"}, "iqn": {"n_quantiles"}}
-    recipes = sorted(glob.glob(os.path.join(ROOT, "recipes", "*.json")))
-    assert len(recipes) >= 6
-    for path in recipes:
-        with open(path) as f:
-            named = json.load(f)["options"]
-        # a distillation draws the teacher's fractions whatever the student's head
-        uses = {"n_target_taus"} if named.get("teacher") else set()
-        missing = set(options.RUN_OPTIONS) - not_shaping - (unused[named["head"]] - uses) - set(named)
-        assert not missing, f"{os.path.basename(path)} leaves {sorted(missing)} to the defaults"
-        bot_6_train.parse_args(["--recipe", path])  # and the trainer reads it
-
-
 def test_the_trainer_s_defaults_are_the_one_night_recipe():
     """`python bot_6_train.py` runs recipes/one-night.json: every option a run keeps, and every
     schedule, is the same from the defaults as from the recipe; the night stops by itself."""
@@ -733,7 +804,7 @@ def test_a_student_learns_the_teacher_s_quantiles_not_the_rewards(tmp_path, teac
     args = bot_6_train.parse_args(["--head", "iqn", "--n-act-taus", "8", "--embedding-dim", "16", "--learning-rate",
                                    "1e-3", "--batch-size", "4", "--teacher", teacher_path])
     args.bf16 = False
-    student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))
+    student = distill.Student(6, args, torch.device("cpu"))
     replay = OneBatch(returns=[100.0, -100.0, 50.0, 0.0], discounts=[0.0, 0.0, 0.0, 0.0])
     states = torch.from_numpy(replay.batch.states)
     with torch.no_grad():
@@ -749,8 +820,8 @@ def test_a_student_learns_the_teacher_s_quantiles_not_the_rewards(tmp_path, teac
 def test_a_student_learns_the_teacher_s_choices_where_its_values_lie_close(tmp_path):
     """The teacher's six values of a state lie within a few hundredths of a common level, as the
     shipped network's do: the student's greedy action becomes the teacher's on each state (without
-    the KL term it did not within as many updates; benchmarks/distill_loss.py measures both losses
-    on the shipped network's own states)."""
+    the KL term it did not within as many updates; docs/experiments/09-distilled-students.md measured
+    both losses on the shipped network's own states)."""
     # the teacher's quantiles of the 4 states: 3 + 0.02 x the action's rank, its best action another
     # on each state, spread over -0.5..0.5 across its 5 fractions
     ranks = torch.tensor([[5, 0, 1, 2, 3, 4], [0, 5, 1, 2, 3, 4], [1, 0, 5, 2, 3, 4], [2, 0, 1, 5, 3, 4]])
@@ -761,7 +832,7 @@ def test_a_student_learns_the_teacher_s_choices_where_its_values_lie_close(tmp_p
     args = bot_6_train.parse_args([*conftest.CHEAP_NETWORK, "--batch-size", "4", "--n-target-taus", "5",
                                    "--teacher", teacher_path])
     args.bf16 = False
-    student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))
+    student = distill.Student(6, args, torch.device("cpu"))
     student.teacher = lambda states, fractions: quantiles  # the batch's 4 states, in order
     replay = OneBatch(returns=[0.0] * 4, discounts=[0.0] * 4)
     for _ in range(300):
@@ -784,7 +855,7 @@ def test_a_student_shows_the_teacher_each_stored_state_about_once(tmp_path):
     for step in range(100):
         replay.add(rng.integers(0, 256, (2, 84, 84), dtype=np.uint8), np.full(2, step == 0), rng.integers(6, size=2),
                    np.zeros(2, np.float32), np.zeros(2, bool))
-    student = distill.student(bot_6_train.Learner, bot_6_train.quantile_huber_loss)(6, args, torch.device("cpu"))
+    student = distill.Student(6, args, torch.device("cpu"))
     network, shown = student.teacher, []
     student.teacher = lambda states, fractions: shown.append(len(states)) or network(states, fractions)
     for _ in range(40):
@@ -818,15 +889,20 @@ def test_a_distilled_student_trains_resumes_and_plays(run_here, tmp_path):
     """One command distils the shipped network into a Nature-torso IQN student; a resume keeps the
     teacher, and the student plays as any model does."""
     out = tmp_path / "student"
-    first = run_here("bot_6_train.py", "--out", out, *conftest.tiny(steps=1600), "--head", "iqn", "--n-act-taus", 8,
-                     "--teacher", SHIPPED)
+    student = [*conftest.tiny(steps=1600), "--head", "iqn", "--n-act-taus", 8, "--teacher", SHIPPED]
+    first = run_here("bot_6_train.py", "--out", out, *student)
     assert first.returncode == 0, first.stderr
+    before = read_checkpoint(out)
     resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2400)
     assert resumed.returncode == 0, resumed.stderr
     state = read_checkpoint(out)
-    assert state["options"]["teacher"] == SHIPPED and state["progress"]["updates"] > 0
+    assert state["options"]["teacher"] == SHIPPED and before["progress"]["updates"] > 0
+    every_layer_learned(before, state)
+    # the teacher's quantiles stay where they are, so the loss of fitting them falls: row after row
+    # in the first start (14.0, 6.7, 3.9 when measured), and after the resume still under half the first
     losses = [float(r["loss"]) for r in read_rows(out / "train_log.csv") if r["loss"]]
-    assert losses and all(np.isfinite(losses))
+    assert len(losses) == 4 and all(np.isfinite(losses))
+    assert losses[0] > losses[1] > losses[2] and losses[3] < 0.5 * losses[0], losses
     assert atari_model.read_card(str(out / "SpaceInvaders-v0.safetensors"))["training_options"]["teacher"] == SHIPPED
     play_lines(run_here("bot_6_dqn.py", "--model", out / "SpaceInvaders-v0.safetensors", "--episodes", 1,
                         "--max-steps", 50), 1)

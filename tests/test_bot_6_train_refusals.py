@@ -93,14 +93,6 @@ def test_a_buffer_larger_than_memory_is_refused_at_the_start(run_here, tmp_path)
     assert not (tmp_path / "run" / "train_log.csv").exists()
 
 
-def test_every_fixed_option_is_a_run_option_and_none_is_adjustable():
-    from training import options
-
-    assert set(options.FIXED) | set(options.ADJUSTABLE) | set(options.SCHEDULED) == set(options.RUN_OPTIONS)
-    assert {"head", "torso", "num_envs", "buffer_size", "seed", "env"} <= set(options.FIXED)
-    assert bot_6_train.parse_args(["--moment-updates", "7"]).moment_updates == 7
-
-
 def test_a_buffer_larger_than_an_address_space_limit_is_refused_at_the_start(tmp_path):
     """Under `ulimit -v` (RLIMIT_AS) numpy's allocation itself would fail with a traceback: the
     limit counts as memory that is not available."""

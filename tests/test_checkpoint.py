@@ -1,6 +1,7 @@
 """bot_6_train's checkpoint: the network without Adam's moments, which a resume re-estimates; a
 checksum of every tensor; the previous checkpoint kept; never a network with non-finite weights."""
 
+import hashlib
 import json
 import os
 
@@ -23,18 +24,31 @@ def read_file(path):
         return f.metadata(), {key: f.get_tensor(key) for key in f.keys()}
 
 
+def stored_bytes(path):
+    """Each tensor's bytes in a safetensors file, read as the format lays them out: the length of
+    the header (8 bytes, little-endian), the header (JSON: each tensor's dtype, shape and offsets
+    in the data), then the data."""
+    data = path.read_bytes()
+    length = int.from_bytes(data[:8], "little")
+    header, body = json.loads(data[8:8 + length]), data[8 + length:]
+    return {key: body[start:end] for key, (start, end) in
+            ((key, entry["data_offsets"]) for key, entry in header.items() if key != "__metadata__")}
+
+
 def test_the_checkpoint_is_the_network_and_checksums(tiny_run):
     """About the size of the float32 network alone (under 10 MB for the IQN run's): no target
-    network, no moments; each tensor's SHA-256 in the metadata."""
+    network, no moments; in the metadata, the SHA-256 of each tensor's bytes in the file."""
     path = tiny_run / checkpoint.NAME
     metadata, tensors = read_file(path)
-    network = atari_model.QNetwork(6, bot_6_train.N_QUANTILES)
+    network = atari_model.QNetwork(6, bot_6_train.parse_args(conftest.tiny()).n_quantiles)  # the run's network
     assert metadata["format"] == checkpoint.FORMAT
     assert not any(key.startswith("adam.") for key in tensors)
     assert {key for key in tensors if key.startswith("online.")} == {f"online.{k}" for k in network.state_dict()}
     assert 4 * atari_model.parameter_count(network) < path.stat().st_size < 4 * atari_model.parameter_count(network) + 50_000
-    sums = json.loads(metadata["sha256"])
-    assert set(sums) == set(tensors) and all(sums[k] == checkpoint.checksum(v) for k, v in tensors.items())
+    sums, stored = json.loads(metadata["sha256"]), stored_bytes(path)
+    assert set(sums) == set(stored) == set(tensors)
+    assert all(sums[key] == hashlib.sha256(data).hexdigest() for key, data in stored.items())
+    assert all(len(data) == tensors[key].numel() * tensors[key].element_size() for key, data in stored.items())
     assert checkpoint.load(str(tiny_run))["adam"] == {}
 
 
@@ -48,9 +62,9 @@ def test_moments_are_re_estimated_at_learning_rate_zero():
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     replay = OneBatch(returns=[1.0, -1.0, 0.5, 0.0], discounts=[0.0, 0.0, 0.5, 0.25])
     weights = {k: v.clone() for k, v in learner.online.state_dict().items()}
-    learner.moments_missing, learner.updates = True, 5
+    learner.updates = 5
     checkpoint.estimate_moments(learner, replay)
-    assert not learner.moments_missing and learner.updates == 5  # no update counted, no target copy
+    assert learner.updates == 5  # no update counted, no target copy
     assert all(torch.equal(v, weights[k]) for k, v in learner.online.state_dict().items())
     assert [group["lr"] for group in learner.optimizer.param_groups] == [args.learning_rate]
     gradients = {name: p.grad.clone() for name, p in learner.online.named_parameters()}
@@ -96,11 +110,11 @@ def test_a_checkpoint_with_moments_resumes_with_them(run_here, tiny_copy):
     assert set(loaded["adam"]) == {k for k, v in state["online"].items() if v.is_floating_point()}
     assert float(loaded["adam"]["head.weight"]["exp_avg_sq"][0, 0]) == pytest.approx(1e-6, rel=0.01)
     args = bot_6_train.parse_args([])
-    options.restore(args, loaded, renew=False)
+    options.from_checkpoint(args, loaded, renew=False)
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     checkpoint.restore_learner(learner, loaded)
-    assert not learner.moments_missing
+    assert "learn" not in vars(learner)  # the moments are in the file: nothing to re-estimate first
     moments = learner.optimizer.state[learner.online.head.weight]
     assert float(moments["step"]) == state["progress"]["updates"]
     resumed = run_here("bot_6_train.py", "--out", tiny_copy, "--resume", "--steps", 2800)
@@ -131,7 +145,7 @@ def test_a_damaged_checkpoint_is_refused_and_the_previous_one_named(run_here, ti
 def test_non_finite_weights_are_never_saved(tiny_copy, tmp_path):
     state = checkpoint.load(str(tiny_copy))
     args = bot_6_train.parse_args([])
-    options.restore(args, state, renew=False)
+    options.from_checkpoint(args, state, renew=False)
     args.bf16 = False
     learner = bot_6_train.Learner(6, args, torch.device("cpu"))
     checkpoint.restore_learner(learner, state)

@@ -1,7 +1,6 @@
 """The replay buffers rebuild exactly the stacks the network saw, and correct n-step returns;
 prioritized replay draws in proportion to priority, and only what uniform replay could draw."""
 
-import types
 
 import numpy as np
 import pytest
@@ -98,8 +97,7 @@ def test_stacks_and_returns_match_the_stream(capacity, steps, kind):
 def test_a_distillation_buffer_keeps_the_teacher_s_quantiles_of_a_state_until_its_slot_is_rewritten(kind):
     """Each replayed state gets the quantiles the teacher gives its frames now, though the buffer is
     written through several times; a state replayed again is not shown to the teacher again."""
-    labelled = distill.labelled(ReplayBuffer, types.SimpleNamespace(teacher="teacher.safetensors"))
-    storage = labelled(2, 2 * 40, 3, 0.9, np.random.default_rng(1))
+    storage = distill.TeacherLabels(2, 2 * 40, 3, 0.9, np.random.default_rng(1))
     replay = PrioritizedReplay(storage, 0.5, 0.5) if kind == "prioritized" else storage
     quantiles = lambda states: (states.to(torch.float64).sum(dim=(2, 3))[:, None, :].expand(-1, 6, -1)
                                 + torch.arange(6.0, dtype=torch.float64)[:, None])  # [B, A = 6, N' = 4], exact

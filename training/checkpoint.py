@@ -5,11 +5,11 @@ SHA-256 checksum of each; the options, the progress counters and the other gener
 JSON in its metadata. Two things are left out because a resume rebuilds them:
 
 * the target network: a resumed run starts it as a copy of the online network, as every
-  TARGET_UPDATE updates do anyway;
+  --target-update updates do anyway;
 * Adam's two moments (as large as the network): a resume re-estimates them from --moment-updates
   replayed batches at learning rate 0 before its first real update (`estimate_moments`). With
   beta2 = 0.999 the moments forget in about 1000 updates, so those batches give them back
-  (models/TRAINING.md, section 6, measures the resume against one from the moments kept).
+  (docs/experiments/04-resume.md measures the resume against one from the moments kept).
 
 Each save keeps the checkpoint it replaces as checkpoint.previous.safetensors (the disk's, not
 git's), so that a damaged file is never the only copy; a network with non-finite weights is never
@@ -30,7 +30,7 @@ import warnings
 import torch
 
 import bot_common
-from training import distill, options
+from training import options
 
 FORMAT = "bot_6_train-checkpoint-v3"
 WITH_MOMENTS = "bot_6_train-checkpoint-v2"  # the format before: Adam's moments in bf16, no checksums
@@ -39,6 +39,9 @@ PREVIOUS_NAME = "checkpoint.previous.safetensors"  # the one a save replaced
 LEGACY_NAME = "checkpoint.pt"
 MOMENTS = ("exp_avg", "exp_avg_sq")
 TRAINED_KEYS = ("step", "frames", "hours")  # progress["trained"]: how far the online network has learned
+# Run options newer than the first checkpoints, and the value those checkpoints ran with
+OLD_CHECKPOINT_OPTIONS = {"head": "qr", "torso": "nature", "screen": "last", "replay": "uniform", "double_q": "off",
+                          "munchausen": "off", "munchausen_alpha": 0.9, "munchausen_tau": 0.03, "teacher": None}
 
 
 def path_in(out):
@@ -119,7 +122,7 @@ def load(out, asked_by="--resume"):
         why = str(error).splitlines()[0][:80] if str(error) else type(error).__name__
         raise bot_common.UserError(f"{asked_by}: {path} is not a readable checkpoint ({why}); "
                                    f"{fallback(out)}") from None
-    for key, value in options.OLD_CHECKPOINT_OPTIONS.items():
+    for key, value in OLD_CHECKPOINT_OPTIONS.items():
         state["options"].setdefault(key, value)
     # checkpoints older than an option's schedule ran at one value of it throughout
     for key in options.SCHEDULED:
@@ -191,7 +194,8 @@ def restore_learner(learner, state):
                                 if name in state["adam"]}
     learner.optimizer.load_state_dict(optimizer_state)
     learner.updates = state["progress"]["updates"]
-    learner.moments_missing = learner.updates > 0 and not state["adam"]
+    if learner.updates > 0 and not state["adam"]:
+        learner.learn = moments_first(learner)
 
 
 def begin(args):
@@ -204,7 +208,7 @@ def begin(args):
     state = None
     if args.resume:
         state = load(args.out)
-        options.restore(args, state)
+        options.from_checkpoint(args, state)
     elif exists(args.out):
         raise bot_common.UserError(f"{path_in(args.out)} exists: continue that run with --resume, "
                                    "or pick another --out")
@@ -218,11 +222,13 @@ def check_out(out):
     """--out must be a folder this process can write in (made if missing), before any long work."""
     if os.path.exists(out) and not os.path.isdir(out):
         raise bot_common.UserError(f"--out {out} is a file, not a folder: pick another --out")
+    made = not os.path.exists(out)
     try:
         os.makedirs(out, exist_ok=True)
-        bot_common.atomic_write_text(os.path.join(out, ".write-test"), "")
-        os.remove(os.path.join(out, ".write-test"))
+        bot_common.check_room(os.path.join(out, NAME), 1 << 16)  # real bytes: a full disk takes an empty file
     except OSError as error:
+        if made and os.path.isdir(out) and not os.listdir(out):
+            os.rmdir(out)  # a folder made here for nothing
         raise bot_common.UserError(f"--out {out}: cannot write there ({bot_common.why(error)}); "
                                    "pick another --out") from None
 
@@ -232,7 +238,7 @@ def restore(state, learner, rng, args):
     and random generators restored. Refuses a run that has no steps or hours left to train."""
     progress = {"step": 0, "updates": 0, "frames": 0, "hours": 0.0, "games": 0, "starts": 0, "best_eval": -1.0,
                 "evals": 0, "evaluated_updates": -1}  # evaluated_updates: learner.updates at the last evaluation
-    if state is not None:  # its schedules are args.schedules now (options.restore)
+    if state is not None:  # its schedules are args.schedules now (options.from_checkpoint)
         progress.update({k: v for k, v in state["progress"].items() if not k.endswith("_schedule")})
         restore_learner(learner, state)
         rng.bit_generator.state = state["rng_numpy"]
@@ -246,6 +252,7 @@ def restore(state, learner, rng, args):
         raise bot_common.UserError(f"the run in {args.out} has trained {progress['hours']:.3f} hours: "
                                    f"ask for more with --hours (now {args.hours:g})")
     if getattr(args, "teacher", None):  # a distillation learns one teacher: the file must not change under it
+        from training import distill
         distill.check_teacher(progress, args.teacher)
     return progress
 
@@ -254,6 +261,18 @@ def trained_so_far(progress):
     """How far the online network has learned: the progress at its last update (a checkpoint
     older than that entry gives its own step, frames and hours, true of one written while learning)."""
     return progress.get("trained") or {key: progress[key] for key in TRAINED_KEYS}
+
+
+def moments_first(learner):
+    """learner.learn, which first re-estimates Adam's moments (a checkpoint that keeps none)."""
+    learn = learner.learn
+
+    def first_learn(replay):
+        del learner.learn  # from now on the learner's own
+        estimate_moments(learner, replay)
+        return learn(replay)
+
+    return first_learn
 
 
 def estimate_moments(learner, replay):
@@ -269,12 +288,12 @@ def estimate_moments(learner, replay):
     for group in optimizer.param_groups:
         group["lr"] = 0.0
     done = 0
-    while done < learner.args.moment_updates and not learner.stop_requested():  # minutes with the defaults
+    stop_requested = getattr(learner, "stop_requested", lambda: False)  # training/supervisor.py: Ctrl-C or SIGTERM
+    while done < learner.args.moment_updates and not stop_requested():  # minutes with the defaults
         learner.gradient_step(replay)
         done += 1
     for group, rate in zip(optimizer.param_groups, rates):
         group["lr"] = rate
-    learner.moments_missing = False
     print(f"Adam's moments re-estimated from {done} batches at learning rate 0 (the checkpoint keeps none)",
           file=sys.stderr, flush=True)
 

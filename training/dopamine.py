@@ -1,12 +1,12 @@
 """A run's training games beside Dopamine's published curve of the same agent, at equal frames.
 
-    python -m training.dopamine models/iqn-impala --agent IQN --torso impala --png beside-dopamine.png
+    python -m training.dopamine results/runs/spaceinvaders-iqn-impala --agent IQN --torso impala --png beside-dopamine.png
 
 Dopamine's baselines give, for each iteration of 1M emulator frames (sticky actions 0.25, frame
 skip 4: SpaceInvaders-v0's settings), the mean score of the training games of each of 5 seeds;
 results/dopamine-spaceinvaders.csv keeps their mean and the lowest and highest seed. A run's figure
 at the same point is the mean of its own training games that ended in those 1M frames, weighted
-as in compare_runs. Both are epsilon-greedy games played while learning, so they sit below an
+as in run_scores. Both are epsilon-greedy games played while learning, so they sit below an
 evaluation's scores; what they share is the frame count, not the machine, the replay ratio or
 the hours.
 """
@@ -18,7 +18,7 @@ import os
 import numpy as np
 
 import bot_common
-from training import compare_runs
+from training import run_scores
 
 PUBLISHED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results",
                          "dopamine-spaceinvaders.csv")
@@ -36,8 +36,13 @@ def read_published(path, agent, torso):
     try:
         curve = {int(r["frames_m"]): (float(r["mean"]), float(r["min_seed"]), float(r["max_seed"]))
                  for r in rows if r["agent"] == agent and r["torso"] == torso}
-    except (KeyError, TypeError, ValueError) as error:
-        raise bot_common.UserError(f"{path} is not a table of Dopamine's curves ({error!s:.60})") from None
+    except KeyError as error:
+        raise bot_common.UserError(f"{path} is not a table of Dopamine's curves (it has no column {error})") from None
+    except (TypeError, ValueError) as error:
+        raise bot_common.UserError(f"{path} is not a table of Dopamine's curves ({bot_common.why(error)})") from None
+    if not rows:
+        raise bot_common.UserError(f"{path} holds no rows of Dopamine's curves: give them with --published (the "
+                                   "columns agent, torso, frames_m, mean, min_seed, max_seed)")
     if not curve:
         known = sorted({f"{r['agent']} on {r['torso']}" for r in rows})
         raise bot_common.UserError(f"{path} has no curve of {agent} on {torso}: it has {', '.join(known)}")
@@ -48,7 +53,7 @@ def beside(run, curve):
     """[(frames in millions, the run's mean over those 1M frames, Dopamine's mean, low, high)] for
     every iteration both reach (the run's mean None where none of its games ended in it)."""
     reached = int(run[-1, 0] // 1e6) if len(run) else 0
-    return [(m, compare_runs.window_mean(run, 0, m * 1e6, 1e6), *curve[m])
+    return [(m, run_scores.window_mean(run, 0, m * 1e6, 1e6), *curve[m])
             for m in sorted(curve) if m <= reached]
 
 
@@ -97,7 +102,7 @@ def main(argv=None):
         if args.png:  # before the tables: a figure that cannot be written is known now
             bot_common.check_output(args.png, "--png")
         curve = read_published(args.published, args.agent, args.torso)
-        run = compare_runs.read_run(args.run)
+        run = run_scores.read_run(args.run)
         points = beside(run, curve)
         if not points:
             raise bot_common.UserError(f"{args.run} has not reached 1M frames yet")

@@ -33,7 +33,9 @@ def curve(out):
 def start_logs(out, step, schedules):
     """Keep log rows up to `step` (the checkpoint's): the curve stays continuous over resumes.
 
-    Rows written before a scheduled option's column existed get the value of its schedule."""
+    Rows written before a scheduled option's column existed get the value of its schedule. A log
+    that cannot be written (a full disk) gives a UserError, the logs left as they were; a new run's
+    folder, empty then, is removed."""
     for path, fields in ((train_log(out), TRAIN_FIELDS), (eval_log(out), EVAL_FIELDS)):
         rows = [r for r in read_rows(path) if int(r["step"]) <= step] if os.path.exists(path) else []
         for key in options.SCHEDULED:
@@ -47,17 +49,31 @@ def start_logs(out, step, schedules):
                 writer.writeheader()
                 writer.writerows(rows)
 
-        bot_common.atomic_write(path, write)
+        try:
+            bot_common.atomic_write(path, write)
+        except OSError as error:
+            removed = ""
+            if step == 0 and os.path.isdir(out) and not os.listdir(out):  # nothing of a run in it: no run
+                try:
+                    os.rmdir(out)
+                    removed = f"; the new run's folder {out} is removed"
+                except OSError:
+                    pass
+            raise bot_common.UserError(f"{path} could not be written ({bot_common.why(error)}){removed}: "
+                                       "free space there, or pick another --out") from None
 
 
 def read_rows(path, then="resume"):
     """The rows of a log, each with a whole-number step; UserError naming the first row that is not
     one (the file is left as it is, to be mended by hand, and `then` says what to do next)."""
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
-    except (OSError, UnicodeDecodeError, csv.Error) as error:
-        raise bot_common.UserError(f"{path} cannot be read as a log ({error!s:.60})") from None
+    except UnicodeDecodeError as error:
+        raise bot_common.UserError(f"{path} cannot be read as a log: it is not text (byte {error.start} is not "
+                                   f"UTF-8); give the {os.path.basename(path)} of a run") from None
+    except (OSError, csv.Error) as error:
+        raise bot_common.UserError(f"{path} cannot be read as a log ({bot_common.why(error)})") from None
     for number, row in enumerate(rows, 2):  # line 1 is the header
         try:
             int(row["step"])

@@ -1,81 +1,60 @@
-"""bot_6_train.py's command line, its recipes, and the schedules of the options that change during a run.
+"""bot_6_train.py's options: one declaration each, and what is made from them.
+
+Each option is declared once, as an `Option`: the hyperparameters at the top of bot_6_train.py,
+and this command's own options below (`COMMAND_OPTIONS`). From those declarations come the
+command line, what a checkpoint keeps of a run, what a resume may change, the check of a recipe
+and the table of options in docs/training.md (`python -m training.options` prints it).
+
+What a resume does with an option is its kind:
+
+* fixed: fixes the run (its network, its games, its buffer): kept in the checkpoint; given on the
+  command line with --resume, a value unlike the checkpoint's is refused, never silently dropped.
+* adjustable: decides only how long the run goes and what is logged, measured and written: kept
+  in the checkpoint; given with --resume, a value replaces the checkpoint's.
+* scheduled: steers learning and may follow a schedule, a list of points [step, value] (the first
+  at step 0; a point [S, v] applies to the steps after S); given with --resume, a value becomes a
+  new point of its schedule from the checkpoint's step on (the schedule's later points are dropped).
+* command: this command's only (where to write, how many threads): not kept, not in a recipe.
 
 Where an option's value comes from, first match wins: the command line; on --resume, the run's
-checkpoint; the recipe (--recipe FILE, a new run only); the hyperparameters at the top of
-bot_6_train.py.
+checkpoint; the recipe (--recipe FILE, a new run only); its declared default.
 
-A recipe is a JSON file {"about": "...", "options": {"learning_rate": ..., ...}} whose keys are
-option names with underscores. A scheduled option (SCHEDULED) may be given as a schedule, a list
-of points [step, value]: the first point's step is 0, and a point [S, v] applies to the steps
-after S. Everything a run will do is then fixed when it starts, and one command replays it.
+A recipe is a JSON file {"about": "...", "from": "OTHER.json", "options": {"learning_rate": ...}}
+whose keys are option names with underscores. "from" (optional) names the recipe, in the same
+folder, whose options it starts from: it then lists only what it changes. A recipe without "from"
+that lists every option of a run replays that run whatever the defaults become; one with "from"
+replays it as long as the recipes it starts from stay as they are (tests/test_recipes.py holds
+each committed recipe to the options its run ran with). Everything a run will do is fixed when it
+starts, and one command replays it.
 """
 
 import argparse
+import importlib
 import json
+import os
 import sys
+import typing
 
 import atari_model
-import bot_6_dqn
 import bot_common
-from training import prioritized_replay
 
-# Options that fix the run: kept in the checkpoint, read back on --resume
-RUN_OPTIONS = ("env", "screen", "seed", "num_envs", "buffer_size", "batch_size", "replay", "priority_exponent",
-               "importance_exponent", "train_every", "learning_starts", "learning_rate", "adam_eps", "gamma",
-               "n_step", "head", "torso", "n_quantiles", "n_taus", "n_target_taus", "n_act_taus", "embedding_dim",
-               "target_update", "double_q", "munchausen", "munchausen_alpha", "munchausen_tau", "teacher", "epsilon_start", "epsilon_end", "epsilon_steps", "max_grad_norm",
-               "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "steps", "hours",
-               "refill", "keep_replay", "moment_updates")
-# Options that only decide how long the run goes and what is logged, measured and written: a
-# value given on the command line with --resume replaces the checkpoint's. A new --model-name
-# keeps a shipped model apart from the run's later best networks.
-ADJUSTABLE = ("steps", "hours", "eval_every", "eval_games", "eval_max_steps", "log_every", "model_name", "refill",
-              "keep_replay", "moment_updates")
-# Options that steer learning and follow a schedule; given on the command line with --resume, a
-# value becomes a new point [step, value] of its schedule from the checkpoint's step on (the
-# schedule's later points are dropped). Each key: its name in messages, and how the curve labels it.
-SCHEDULED = {"learning_rate": ("learning rate", lambda value: f"lr {float(value):g}"),
-             "train_every": ("steps per update", lambda value: f"1 update per {int(value)} steps"),
-             "screen": ("screen", lambda value: f"{value} screen"),
-             "replay": ("replay", lambda value: f"{value} replay"),
-             "double_q": ("double Q", lambda value: f"double Q {value}")}
-# Options that fix the run for good (its network, its games, its buffer): given on the command line with
-# --resume, a value unlike the checkpoint's is refused, never silently dropped
-FIXED = tuple(key for key in RUN_OPTIONS if key not in ADJUSTABLE and key not in SCHEDULED)
-# Run options newer than the first checkpoints, and the value those checkpoints ran with
-OLD_CHECKPOINT_OPTIONS = {"head": "qr", "torso": "nature", "screen": "last", "replay": "uniform", "double_q": "off",
-                          "munchausen": "off", "munchausen_alpha": 0.9, "munchausen_tau": 0.03, "teacher": None}
+KINDS = ("fixed", "adjustable", "scheduled", "command")  # what a resume does with an option (above)
 
 
-def build_parser(hp):
-    """The parser of bot_6_train.py; hp: the module whose upper-case names are the defaults."""
-    parser = argparse.ArgumentParser(description=hp.__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    pos = bot_common.positive_int
-    add = parser.add_argument
-    add("--recipe", metavar="FILE", default=None,
-        help="a JSON recipe: the options of a whole run, with schedules for the scheduled ones")
-    add("--steps", type=pos, default=hp.STEPS, help="environment steps in all (the run's total, also on --resume)")
-    add("--hours", type=hours_limit, default=hp.HOURS,
-        help="stop (with a checkpoint, to be resumed) once the run has trained this many hours in all "
-             "(none: no limit, the run goes on to its --steps)")
-    add("--out", default=hp.OUT_DIR, help="folder for the checkpoint, logs, curve and best model")
-    add("--resume", action="store_true", help="continue the run whose checkpoint is in --out")
-    # the two export modes each write one file and exit, so asking for both is a mistake
-    export_mode = parser.add_mutually_exclusive_group()
-    export_mode.add_argument("--export", action="store_true",
-        help="write the checkpoint's current network as OUT/last.safetensors and exit; its card "
-             "gives the last evaluation's score where nothing was learned after it")
-    export_mode.add_argument("--average", type=pos, metavar="K", default=None,
-        help="write the mean of the weights of the newest K networks in OUT/evaluated as "
-             "OUT/average.safetensors (with its card) and exit")
-    add("--threads", type=pos, default=bot_common.cpu_cores(), help="CPU threads for torch")
-    add("--seed", type=bot_common.seed_int, default=0, help="seed for every random number generator")
-    add("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where the network runs")
-    add("--precision", choices=["auto", "bf16", "fp32"], default="auto",
-        help="arithmetic of the network during training (auto: bf16 where the hardware is fast at it)")
-    add_learning_options(parser, hp)
-    return parser
+class Option(typing.NamedTuple):
+    """One option of bot_6_train.py, declared once."""
+    name: str  # with underscores: the recipe's key; --learning-rate on the command line is "learning_rate"
+    default: object
+    type: object  # text -> value (raising argparse.ArgumentTypeError), or the tuple of values allowed, or bool (a flag)
+    kind: str  # one of KINDS: what a resume does with it
+    help: str
+    label: tuple = None  # scheduled: (its name in messages, how the curve labels a value: a format string)
+    metavar: str = None
+    alone: bool = False  # an option that writes one file and exits: at most one such option in a command
+
+    @property
+    def flag(self):
+        return "--" + self.name.replace("_", "-")
 
 
 def hours_limit(text):
@@ -83,75 +62,83 @@ def hours_limit(text):
     return None if str(text).lower() == "none" else bot_common.positive_float(text)
 
 
-def add_learning_options(parser, hp):
-    """The options of what is learned and how: the hyperparameters at the top of bot_6_train.py."""
-    pos, nonneg, posf, prob = (bot_common.positive_int, bot_common.non_negative_int,
-                               bot_common.positive_float, bot_common.probability)
-    add = parser.add_argument
-    add("--env", default=bot_6_dqn.ENV_ID, help="Atari environment id to train and evaluate on")
-    add("--screen", choices=sorted(atari_model.SCREENS), default=hp.SCREEN,
-        help="what the network sees of each step: the average of the last two emulator frames, or the "
-             "last one (scheduled)")
-    add("--model-name", default=hp.MODEL_NAME,
-        help="file name (without .safetensors) of the best model (default: the game's id, as "
-             "SpaceInvaders-v0); may be given anew on --resume, the new file then written by the first "
-             "evaluation and by every one that beats the run's best")
-    add("--num-envs", type=pos, default=hp.NUM_ENVS, help="games played side by side")
-    add("--buffer-size", type=pos, default=hp.BUFFER_SIZE, help="replay buffer size in transitions")
-    add("--batch-size", type=pos, default=hp.BATCH_SIZE, help="transitions per gradient update")
-    add("--replay", choices=["uniform", "prioritized"], default=hp.REPLAY,
-        help="draw replayed transitions uniformly, or in proportion to their last loss^alpha (scheduled)")
-    add("--priority-exponent", type=bot_common.non_negative_float, default=hp.PRIORITY_EXPONENT,
-        help="alpha of prioritized replay: 0 draws uniformly")
-    add("--importance-exponent", type=prob, default=hp.IMPORTANCE_EXPONENT,
-        help="beta of prioritized replay: how much of its bias the loss weights undo (1: all)")
-    add("--train-every", type=pos, default=hp.TRAIN_EVERY, help="environment steps per gradient update (scheduled)")
-    add("--learning-starts", type=nonneg, default=hp.LEARNING_STARTS, help="steps stored before learning")
-    add("--refill", type=nonneg, default=hp.REFILL,
-        help="on --resume: steps stored in the emptied replay buffer before learning goes on, from the "
-             "run's --learning-starts (none given) up to --buffer-size; kept for later resumes, so a "
-             "recipe's value serves every resume of its run")
-    add("--moment-updates", type=pos, default=hp.MOMENT_UPDATES,
-        help="on --resume from a checkpoint without Adam's moments: replayed batches at learning rate 0 "
-             "that re-estimate them before learning goes on")
-    add("--keep-replay", choices=["off", "on"], default=hp.KEEP_REPLAY,
-        help="on: each stop writes the replay buffer to OUT/replay/ (about 7 GB when full: the disk's, not "
-             "git's), and --resume reads it back instead of refilling; kept for later resumes")
-    add("--learning-rate", type=posf, default=hp.LEARNING_RATE, help="Adam's learning rate (scheduled)")
-    add("--adam-eps", type=posf, default=hp.ADAM_EPS, help="Adam's epsilon")
-    add("--gamma", type=prob, default=hp.GAMMA, help="discount factor")
-    add("--n-step", type=pos, default=hp.N_STEP, help="steps of reward before bootstrapping")
-    add("--head", choices=sorted(atari_model.HEADS), default=hp.HEAD,
-        help="qr: N quantiles at fixed fractions (QR-DQN); iqn: quantiles at sampled fractions (IQN)")
-    add("--torso", choices=list(atari_model.TORSOS), default=hp.TORSO,
-        help="the convolutions: nature (the Nature DQN's 3), impala (IMPALA's 15, residual) or impala-half "
-             "(IMPALA's at half the channels)")
-    add("--n-quantiles", type=pos, default=hp.N_QUANTILES, help="quantiles per action (qr)")
-    add("--n-taus", type=pos, default=hp.N_TAUS, help="fractions drawn for the online network's quantiles (iqn: N)")
-    add("--n-target-taus", type=pos, default=hp.N_TARGET_TAUS, help="fractions drawn for the target's (iqn: N')")
-    add("--n-act-taus", type=pos, default=hp.N_ACT_TAUS, help="fractions that Q(s, a) averages when acting (iqn: K)")
-    add("--embedding-dim", type=pos, default=hp.EMBEDDING_DIM, help="cosines that embed a fraction (iqn)")
-    add("--target-update", type=pos, default=hp.TARGET_UPDATE, help="gradient updates between target copies")
-    add("--double-q", choices=["off", "on"], default=hp.DOUBLE_Q,
-        help="on: the online network picks the next action that the target network values (scheduled)")
-    add("--munchausen", choices=["off", "on"], default=hp.MUNCHAUSEN,
-        help="on: Munchausen's target (the scaled log-policy of the action taken added to the reward, "
-             "the soft value of the next state)")
-    add("--munchausen-alpha", type=prob, default=hp.MUNCHAUSEN_ALPHA, help="munchausen: the scale of its bonus")
-    add("--munchausen-tau", type=posf, default=hp.MUNCHAUSEN_TAU,
-        help="munchausen: the temperature of the policy softmax(Q / tau)")
-    add("--teacher", metavar="MODEL", default=hp.TEACHER,
-        help="a model file whose quantiles the network learns instead of the rewards' (distillation)")
-    add("--epsilon-start", type=prob, default=hp.EPSILON_START, help="initial exploration probability")
-    add("--epsilon-end", type=prob, default=hp.EPSILON_END, help="final exploration probability")
-    add("--epsilon-steps", type=pos, default=hp.EPSILON_STEPS, help="steps over which exploration decays")
-    add("--max-grad-norm", type=posf, default=hp.MAX_GRAD_NORM, help="gradient clipping norm")
-    add("--eval-every", type=pos, default=hp.EVAL_EVERY, help="steps between evaluations")
-    add("--eval-games", type=pos, default=hp.EVAL_GAMES, help="games per evaluation")
-    add("--eval-max-steps", type=pos, default=hp.EVAL_MAX_STEPS,
-        help="cut evaluation games short after this many steps")
-    add("--log-every", type=pos, default=hp.LOG_EVERY, help="steps between rows of train_log.csv")
-    add("--checkpoint-minutes", type=posf, default=hp.CHECKPOINT_MINUTES, help="minutes between checkpoints")
+COMMAND_OPTIONS = (
+    Option("recipe", None, str, "command", "a JSON recipe: the options of a whole run, with schedules for the "
+           "scheduled ones", metavar="FILE"),
+    Option("out", "runs/mine", str, "command", "folder for the checkpoint, logs, curve and best model"),
+    Option("resume", False, bool, "command", "continue the run whose checkpoint is in --out"),
+    Option("export", False, bool, "command", "write the checkpoint's current network as OUT/last.safetensors and "
+           "exit; its card gives the last evaluation's score where nothing was learned after it", alone=True),
+    Option("average", None, bot_common.positive_int, "command", "write the mean of the weights of the newest K "
+           "networks in OUT/evaluated as OUT/average.safetensors (with its card) and exit", metavar="K",
+           alone=True),
+    Option("threads", None, bot_common.positive_int, "command", "CPU threads for torch (none given: one a core "
+           "this process may use)"),
+    Option("device", "auto", ("auto", "cpu", "cuda"), "command", "where the network runs"),
+    Option("precision", "auto", ("auto", "bf16", "fp32"), "command", "arithmetic of the network during training "
+           "(auto: bf16 where the hardware is fast at it)"),
+)
+
+
+VARIANTS = ("training.prioritized_replay", "training.munchausen", "training.distill")  # each declares its OPTIONS
+
+
+def declared(hp=None):
+    """Every option: this command's, the hyperparameters of bot_6_train.py (or of the module hp), the variants'."""
+    hp = hp or importlib.import_module("bot_6_train")  # run as a script, bot_6_train is that module too
+    options = COMMAND_OPTIONS + tuple(hp.HYPERPARAMETERS)
+    options += sum((importlib.import_module(name).OPTIONS for name in VARIANTS), ())
+    assert all(option.kind in KINDS for option in options), "an option of an unknown kind"
+    return options
+
+
+def of_kind(*kinds):
+    return tuple(option.name for option in declared() if option.kind in kinds)
+
+
+def label(option, value):
+    """How messages and the curve show a scheduled option's value (a log's text or the value itself)."""
+    return option.label[1].format(option.type(str(value)) if callable(option.type) else value)
+
+
+def run_option_names():
+    """What a checkpoint keeps of a run: every option but the command's own."""
+    return of_kind("fixed", "adjustable", "scheduled")
+
+
+def scheduled_options():
+    """{name: (its name in messages, a function that labels a value)} of the scheduled options."""
+    return {o.name: (o.label[0], lambda value, o=o: label(o, value)) for o in declared() if o.kind == "scheduled"}
+
+
+def __getattr__(name):
+    """The names of the options of each kind, made from the declarations when first asked for:
+    RUN_OPTIONS (what a checkpoint keeps), FIXED, ADJUSTABLE, and SCHEDULED ({name: (its name in
+    messages, a function that labels a value)})."""
+    if name == "RUN_OPTIONS":
+        return run_option_names()
+    if name in ("FIXED", "ADJUSTABLE"):
+        return of_kind(name.lower())
+    if name == "SCHEDULED":
+        return scheduled_options()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def build_parser(hp):
+    """The parser of bot_6_train.py, one argument per declared option."""
+    parser = argparse.ArgumentParser(description=hp.__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    alone = parser.add_mutually_exclusive_group()  # each writes one file and exits: asking for two is a mistake
+    for option in declared(hp):
+        add = (alone if option.alone else parser).add_argument
+        if option.type is bool:
+            add(option.flag, action="store_true", help=option.help)
+        elif isinstance(option.type, tuple):
+            add(option.flag, choices=option.type, default=option.default, help=option.help)
+        else:
+            kind = None if option.type is str else option.type  # a name: a recipe must give it in quotes
+            add(option.flag, type=kind, default=option.default, help=option.help, metavar=option.metavar)
+    return parser
 
 
 def parse_args(argv, hp):
@@ -167,17 +154,20 @@ def parse_args(argv, hp):
     for key in keys:
         if getattr(args, key) is unset:
             setattr(args, key, recipe.get(key, parser.get_default(key)))
-    for key in SCHEDULED:
+    for key in scheduled_options():
         value = getattr(args, key)
         args.schedules[key] = [[0, value]] if key in args.explicit or not isinstance(value, list) else value
         setattr(args, key, args.schedules[key][0][1])
     if args.model_name is None:  # the best network is named after its game (a resume reads the run's own name)
         args.model_name = args.env
+    if args.threads is None:
+        args.threads = bot_common.cpu_cores()
     return args
 
 
-def read_recipe(path, parser):
-    """The options of a recipe file, checked as the command line would check them."""
+def read_recipe(path, parser, inside=()):
+    """The options of a recipe file, over those of the recipe it starts from ("from"), checked as
+    the command line would check them. inside: the recipes that start from this one, so far."""
     def refuse(why):
         raise bot_common.UserError(f"--recipe {path}: {why}")
 
@@ -193,11 +183,11 @@ def read_recipe(path, parser):
         refuse('has no "options" object')
     actions = {a.dest: a for a in parser._actions}
     for key, value in options.items():
-        if key not in RUN_OPTIONS:
+        if key not in run_option_names():
             refuse(f"{key!r} is not an option a recipe can set")
-        if isinstance(value, list) and key not in SCHEDULED:
-            refuse(f"{key} takes one value, not a list: only {', '.join(SCHEDULED)} follow a schedule")
-        points = value if key in SCHEDULED and isinstance(value, list) else [[0, value]]
+        if isinstance(value, list) and key not in scheduled_options():
+            refuse(f"{key} takes one value, not a list: only {', '.join(scheduled_options())} follow a schedule")
+        points = value if key in scheduled_options() and isinstance(value, list) else [[0, value]]
         steps = [p[0] if isinstance(p, list) and len(p) == 2 else None for p in points]
         # a step is a whole number: JSON's true, 1000.5, "a" and null are none
         if not points or any(type(step) is not int for step in steps) or steps[0] != 0 or \
@@ -206,8 +196,16 @@ def read_recipe(path, parser):
                    f"steps rising (as in [[0, 0.0001], [8000000, 2.5e-05]]), not {json.dumps(value)[:60]}")
         for point in points:
             point[1] = checked_value(actions[key], point[1], refuse)
-        options[key] = points if key in SCHEDULED and isinstance(value, list) else points[0][1]
-    return options
+        options[key] = points if key in scheduled_options() and isinstance(value, list) else points[0][1]
+    base = recipe.get("from")
+    if base is None:
+        return options
+    if not isinstance(base, str):
+        refuse(f'"from" names the recipe it starts from, as "pilot-iqn.json", not {json.dumps(base)[:60]}')
+    base_path = os.path.join(os.path.dirname(path), base)
+    if os.path.abspath(base_path) in inside + (os.path.abspath(path),):
+        refuse(f'"from": {base} starts from this recipe itself')
+    return {**read_recipe(base_path, parser, inside + (os.path.abspath(path),)), **options}
 
 
 def checked_value(action, value, refuse):
@@ -225,26 +223,26 @@ def checked_value(action, value, refuse):
     return converted
 
 
-def restore(args, state, renew=True):
+def from_checkpoint(args, state, renew=True):
     """The run's options come from its checkpoint; with `renew`, the adjustable and scheduled ones
     given on the command line replace the checkpoint's (a scheduled one from the checkpoint's step)."""
     if args.recipe and renew:
         raise bot_common.UserError("--recipe starts a new run; --resume continues the recipe kept in the checkpoint")
-    given_anew = args.explicit & set(ADJUSTABLE + tuple(SCHEDULED)) if renew else set()
+    given_anew = args.explicit & set(of_kind("adjustable") + tuple(scheduled_options())) if renew else set()
     options, progress = state["options"], state["progress"]
-    for key in FIXED if renew else ():
+    for key in of_kind("fixed") if renew else ():
         if key in args.explicit and key in options and getattr(args, key) != options[key]:
             flag = "--" + key.replace("_", "-")
             raise bot_common.UserError(
                 f"--resume: {flag} {getattr(args, key)} cannot change the run in {args.out}, which has {flag} "
                 f"{options[key]} from its start; leave it out, or start a new run in another --out")
-    if options.get("head", "qr") not in atari_model.HEADS:
+    if options.get("head", "qr") not in atari_model.HEADS:  # a head removed since (C51's)
         raise bot_common.UserError(f"--resume: the run's head {options['head']!r} is not one this trainer has "
                                    f"({', '.join(atari_model.HEADS)})")
-    for key in RUN_OPTIONS:  # options added since the checkpoint was written keep their value
+    for key in run_option_names():  # options added since the checkpoint was written keep their value
         if key in options and key not in given_anew:
             setattr(args, key, options[key])
-    for key, (name, _) in SCHEDULED.items():
+    for key, (name, _) in scheduled_options().items():
         schedule = [list(point) for point in progress[key + "_schedule"]]
         if key in given_anew and scheduled_value(schedule, progress["step"] + 1) != getattr(args, key):
             print(f"{name} {scheduled_value(schedule, progress['step'] + 1)} -> {getattr(args, key)} "
@@ -266,13 +264,13 @@ def scheduled_value(schedule, step):
 
 def run_options(args):
     """What the checkpoint keeps of the options."""
-    return {key: getattr(args, key) for key in RUN_OPTIONS}
+    return {key: getattr(args, key) for key in run_option_names()}
 
 
 def follow_schedules(args, progress, learner, games, replay, rng):
     """Apply the scheduled options' values for the step about to be played (bot_6_train's loop
     calls it before each step); return the replay buffer to use."""
-    for key, (name, _) in SCHEDULED.items():
+    for key, (name, _) in scheduled_options().items():
         value = scheduled_value(args.schedules[key], progress["step"] + args.num_envs)
         if value == getattr(args, key):
             continue
@@ -283,8 +281,26 @@ def follow_schedules(args, progress, learner, games, replay, rng):
             for group in learner.optimizer.param_groups:
                 group["lr"] = value
         elif key == "replay":
+            from training import prioritized_replay
             replay = prioritized_replay.drawing(replay, args)
         elif key == "screen":  # the emulators show the new screen from a reset of the game on
             learner.online.screen = learner.target.screen = value
             games.start(int(rng.integers(2**31)), screen=value)
     return replay
+
+
+def markdown_table(hp=None):
+    """The table of every option for docs/training.md: its flag, default, kind and meaning."""
+    def shown(value):
+        return "none" if value is None else value if isinstance(value, str) else json.dumps(value)
+
+    rows = ["| option | default | on --resume | what it does |", "|---|---|---|---|"]
+    for option in declared(hp):
+        default = "" if option.type is bool else f"`{shown(option.default)}`"
+        choices = f" ({', '.join(option.type)})" if isinstance(option.type, tuple) else ""
+        rows.append(f"| `{option.flag}` | {default} | {option.kind} | {option.help}{choices} |".replace("\n", " "))
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":
+    sys.stdout.write(markdown_table())

@@ -11,6 +11,18 @@ import numpy as np
 import torch
 
 import atari_model
+import bot_common
+from training.options import Option
+
+# this variant's options (bot_6_train.py declares the others)
+OPTIONS = (
+    Option("replay", "uniform", ("uniform", "prioritized"), "scheduled", "draw transitions uniformly, or by their "
+           "last loss^alpha", label=("replay", "{} replay")),
+    Option("priority_exponent", 0.5, bot_common.non_negative_float, "fixed", "prioritized: P(i) in proportion to "
+           "loss_i^alpha (0: uniform)"),
+    Option("importance_exponent", 0.5, bot_common.probability, "fixed", "prioritized: each loss weighed by "
+           "P(i)^-beta (1: unbiased), as in Dopamine's Rainbow"),
+)
 
 
 class SumTree:
@@ -118,6 +130,13 @@ class PrioritizedReplay:
         games, slots = np.divmod(items, self.storage.capacity)
         returns, discounts, _ = self.storage.n_step_returns(games, slots)
         return self.storage.batch(games, slots, returns, discounts, weights.astype(np.float32))
+
+    def mean_loss(self, batch, losses):
+        """The batch's loss: its transitions' losses [B] weighed by their importance weights; each
+        transition's loss becomes its new priority."""
+        loss = (torch.from_numpy(batch.weights).to(losses.device) * losses).mean()
+        self.update_priorities(batch.where, losses.detach())
+        return loss
 
     def update_priorities(self, where, losses):
         """Each replayed transition's new priority: its loss^alpha (a little above zero, so that

@@ -2,7 +2,7 @@
 a run stops, read back by --resume in place of a refill.
 
 A resume that refills starts learning from a buffer of its newest 20,000 transitions, replaying
-each of them dozens of times; the QR-DQN run of models/TRAINING.md lost ground for about 500,000
+each of them dozens of times; the QR-DQN run of docs/experiments/01-qr-dqn-long-run.md lost ground for about 500,000
 steps after each such start. A kept buffer lets learning go on where it stopped. A full one is
 about 7 GB (one 84x84 frame and a few bytes per transition), so it is meant for the machine's
 own disk, not for git: OUT/replay/ holds one .npy file per field of bot_6_train.ReplayBuffer,

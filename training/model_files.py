@@ -139,7 +139,7 @@ def export_last(args, build_network):
     build_network(args, n_actions): the trainer's network for the run's options. Where no update
     came after the last evaluation, the network is the one evaluated, and the card gives its score."""
     state = checkpoint.load(args.out, asked_by="--export")
-    options.restore(args, state, renew=False)  # the card tells how the checkpoint was trained
+    options.from_checkpoint(args, state, renew=False)  # the card tells how the checkpoint was trained
     network = build_network(args, int(state["online"]["head.bias"].numel()) // outputs_per_action(args))
     network.load_state_dict(state["online"])
     progress, card = state["progress"], model_card(args, state["progress"])
@@ -162,6 +162,9 @@ def export_average(args):
     as in stochastic weight averaging); its card is the newest network's, plus what was averaged.
     """
     folder, kept = evaluated_dir(args.out), evaluated_networks(args.out)
+    if not kept:
+        raise bot_common.UserError(f"--average {args.average}: {folder} holds no evaluated networks yet (the run "
+                                   "has not reached its first evaluation, --eval-every): train on")
     if len(kept) < args.average:
         raise bot_common.UserError(f"--average {args.average}: {folder} holds {len(kept)} "
                                    "evaluated networks; ask for fewer, or train on")
@@ -173,7 +176,7 @@ def export_average(args):
         raise bot_common.UserError(f"--average: the newest {args.average} networks in {folder} were trained "
                                    "on different screens; ask for fewer")
     states = [n.state_dict() for n in networks]
-    average = atari_model.build_network(networks[0].config(), screen=networks[0].screen)
+    average = atari_model.network_from_config(networks[0].config(), screen=networks[0].screen)
     average.load_state_dict({key: torch.stack([state[key] for state in states]).mean(dim=0)
                              for key in states[0]})
     card = atari_model.read_card(chosen[-1])

@@ -1,10 +1,10 @@
-"""The records of bot_6_train's loop: log rows, evaluations, checkpoints and the progress bar."""
+"""What watches over bot_6_train's loop: log rows, evaluations, checkpoints, the progress bar and Ctrl-C."""
 
 import os
 import signal
 import sys
 
-from training import checkpoint, logs, models
+from training import checkpoint, logs, model_files
 
 
 def crossed(step, advance, every):
@@ -12,7 +12,7 @@ def crossed(step, advance, every):
     return step // every - (step - advance) // every
 
 
-class Records:
+class Supervisor:
     """(3) and (4): the log rows, evaluations and checkpoints of the loop, and the progress bar."""
 
     def __init__(self, args, progress, learner, rng, device):
@@ -20,10 +20,10 @@ class Records:
 
         self.args, self.progress, self.learner, self.rng, self.device = args, progress, learner, rng, device
         # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got
-        print(f"training on {models.note_machine(progress, args)} (--precision {args.precision})",
+        print(f"training on {model_files.note_machine(progress, args)} (--precision {args.precision})",
               file=sys.stderr, flush=True)
         logs.start_logs(args.out, progress["step"], args.schedules)
-        models.note_missing_best(args, progress)
+        model_files.note_missing_best(args, progress)
         self.stopwatch = logs.Stopwatch(progress)
         self.window = logs.LogWindow(progress["step"], self.stopwatch)
         # games that ended after the last log row and before the checkpoint go in the next row
@@ -54,7 +54,7 @@ class Records:
         # while the buffer refills the network stays as it was: evaluated once, not again
         evaluation_due = crossed(progress["step"], args.num_envs, args.eval_every)
         if evaluation_due and learner.updates != progress["evaluated_updates"]:
-            models.evaluate(learner, args, progress, self.stopwatch, self.device)
+            model_files.evaluate(learner, args, progress, self.stopwatch, self.device)
             self.plotted_step = progress["step"]
         if (self.stopwatch.hours() - self.last_checkpoint) * 60 > args.checkpoint_minutes:
             self.checkpoint()
@@ -80,7 +80,7 @@ class Records:
         if self.progress["step"] > self.start_step:
             self.checkpoint()
             if self.plotted_step != self.progress["step"]:
-                models.plot(self.args)
+                model_files.plot(self.args)
             return True
         return False
 
@@ -90,7 +90,7 @@ class Records:
             signal.signal(s, handler)
 
     def best_model(self):
-        model = models.best_model(self.args.out, self.args.model_name)
+        model = model_files.best_model(self.args.out, self.args.model_name)
         if not os.path.exists(model):  # a run too short to reach an evaluation still leaves a model
-            models.evaluate(self.learner, self.args, self.progress, self.stopwatch, self.device)
+            model_files.evaluate(self.learner, self.args, self.progress, self.stopwatch, self.device)
         return model

@@ -1,6 +1,6 @@
 """Training runs side by side: their training-game scores at equal frames and at equal hours.
 
-    python -m training.compare_runs models/pilot-iqn models/pilot-qr --png results/pilots.png
+    python -m training.run_scores results/runs/pilot-iqn results/runs/pilot-qr --png results/pilots.png
 
 Each figure is the mean score of the training games (epsilon-greedy, all lives) that ended in a
 window before the point: the last --frames-every million emulator frames, or the last
@@ -30,7 +30,7 @@ def read_run(folder):
         scored = [(float(r["frames"]), float(r["hours"]), n, float(r["score_mean"]))
                   for r, n in zip(rows, games) if r["score_mean"] != "" and n > 0]
     except (KeyError, TypeError, ValueError) as error:
-        raise bot_common.UserError(f"{path} is not a train_log.csv of bot_6_train.py ({error!s:.60})") from None
+        raise bot_common.UserError(f"{path} is not a train_log.csv of bot_6_train.py ({bot_common.why(error)})") from None
     return np.array(scored, dtype=float).reshape(-1, 4)
 
 

@@ -1,10 +1,10 @@
-"""training.compare_runs: training-game scores of runs at equal frames and at equal hours."""
+"""training.run_scores: training-game scores of runs at equal frames and at equal hours."""
 
 import csv
 
 import pytest
 
-from training import compare_runs, dopamine, logs
+from training import run_scores, dopamine, logs
 
 
 def write_log(folder, rows):
@@ -23,7 +23,7 @@ def test_scores_at_equal_frames_and_hours(tmp_path, capsys):
     write_log(tmp_path / "fast", [(500_000, 0.1, 0, ""), (1_000_000, 0.2, 1, 100), (1_500_000, 0.3, 4, 200),
                                   (2_000_000, 0.5, 5, 600)])
     write_log(tmp_path / "slow", [(1_000_000, 0.5, 2, 50), (1_500_000, 1.0, 3, 80)])
-    compare_runs.main([str(tmp_path / "fast"), str(tmp_path / "slow"), "--hours-every", "0.25",
+    run_scores.main([str(tmp_path / "fast"), str(tmp_path / "slow"), "--hours-every", "0.25",
                        "--png", str(tmp_path / "runs.png")])
     out = capsys.readouterr().out
     assert "| fast | 100 |" in out  # by frames: the slower run reaches 1.5M, so one point
@@ -32,16 +32,16 @@ def test_scores_at_equal_frames_and_hours(tmp_path, capsys):
     assert "| 1M | 0.50M-1.50M |" in out and "| fast | 100 | 175 |" in out and "| slow | 50 | 60 |" in out
     assert "| fast | 100 | 300 |" in out and "| slow | - | 50 |" in out  # by hours: slow has no game by 0.25 h
     assert "fast: 2.00M frames in 0.50 training hours" in out
-    fast = compare_runs.read_run(str(tmp_path / "fast"))
-    assert compare_runs.window_mean(fast, 0, 2_000_000, 1_000_000) == pytest.approx(300)
-    assert compare_runs.window_mean(fast, 0, 3_000_000, 1_000_000) is None  # beyond the run's end
+    fast = run_scores.read_run(str(tmp_path / "fast"))
+    assert run_scores.window_mean(fast, 0, 2_000_000, 1_000_000) == pytest.approx(300)
+    assert run_scores.window_mean(fast, 0, 3_000_000, 1_000_000) is None  # beyond the run's end
     assert (tmp_path / "runs.png").stat().st_size > 0
 
 
 def test_runs_too_short_for_a_point_say_so(tmp_path, capsys):
     write_log(tmp_path / "long", [(1_000_000, 0.2, 3, 100), (2_000_000, 0.4, 6, 200)])
     write_log(tmp_path / "short", [(600_000, 0.3, 2, 50)])
-    compare_runs.main([str(tmp_path / "long"), str(tmp_path / "short")])
+    run_scores.main([str(tmp_path / "long"), str(tmp_path / "short")])
     out = capsys.readouterr().out
     assert out.count("(no point yet: the second-longest run has not reached the first)") == 2
     assert "| run |  |" not in out
@@ -49,12 +49,12 @@ def test_runs_too_short_for_a_point_say_so(tmp_path, capsys):
 
 def test_a_folder_without_a_log_is_a_one_line_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
-        compare_runs.main([str(tmp_path)])
+        run_scores.main([str(tmp_path)])
     assert exit_.value.code == 1
     assert "holds no train_log.csv" in capsys.readouterr().err
     (tmp_path / "train_log.csv").write_text("step,frames\n1,x\n")
     with pytest.raises(SystemExit):
-        compare_runs.main([str(tmp_path)])
+        run_scores.main([str(tmp_path)])
     assert "is not a train_log.csv" in capsys.readouterr().err
 
 
@@ -122,7 +122,7 @@ def test_the_run_tools_refuse_what_they_cannot_read_or_write_in_one_line(tmp_pat
     (tmp_path / "binary.csv").write_bytes(bytes(range(256)) * 4)
     _, err = refused(dopamine, [run, "--published", str(tmp_path / "binary.csv")])
     assert "is not a table of Dopamine's curves" in err
-    for tool, extra in ((compare_runs, []), (dopamine, ["--published", str(published)])):
+    for tool, extra in ((run_scores, []), (dopamine, ["--published", str(published)])):
         out, err = refused(tool, [run, *extra, "--png", str(tmp_path / "missing" / "x.png")])
         assert out == "" and "does not exist; create it first" in err  # before the tables
 
@@ -135,5 +135,5 @@ def test_the_run_tools_refuse_what_they_cannot_read_or_write_in_one_line(tmp_pat
         assert err.strip() == f"error: {tmp_path / 'x.png'} could not be written (Read-only file system)"
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "train_log.csv").write_text("step,frames\n1,2\nx,3\n")
-    _, err = refused(compare_runs, [str(tmp_path / "foreign")])
+    _, err = refused(run_scores, [str(tmp_path / "foreign")])
     assert err.strip().endswith("mend or delete that line, then compare again")
