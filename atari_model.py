@@ -144,7 +144,7 @@ class QNetwork(nn.Module):
         return self.quantiles(frames).mean(dim=2)
 
     def config(self):
-        """What rebuilds the network: build_network(config())."""
+        """What rebuilds the network: network_from_config(config())."""
         return with_torso({"n_actions": self.n_actions, "n_quantiles": self.n_quantiles}, self.torso_kind)
 
 
@@ -279,7 +279,7 @@ def as_input(frames):
 HEADS = {"qr": "QR-DQN", "iqn": "IQN"}  # the heads a network can have, and their algorithms' names
 
 
-def build_network(config, screen="last"):
+def network_from_config(config, screen="last"):
     """The network that a config() describes (files without "head" hold quantile networks)."""
     config = dict(config)
     head = config.pop("head", "qr")
@@ -333,13 +333,32 @@ def write_card(model_path, card):
 
 
 def read_card(model_path):
-    """The model's JSON card, or {} when there is none or it is unreadable."""
+    """The model's JSON card, or {} when there is none or it is unreadable (read_card_strictly says why)."""
     try:
-        with open(card_path(model_path)) as f:
-            card = json.load(f)
-        return card if isinstance(card, dict) else {}
-    except (OSError, ValueError):
+        return read_card_strictly(model_path)
+    except ModelError:
         return {}
+
+
+def read_card_strictly(model_path):
+    """The model's JSON card, {} when there is none; ModelError where one is there but is no card:
+    not readable, not JSON (its parser's reason and where), or JSON of something else than an object."""
+    path = card_path(model_path)
+    if not os.path.lexists(path):
+        return {}
+    try:
+        with open(path, encoding="utf-8") as f:
+            card = json.load(f)
+    except UnicodeDecodeError as error:
+        raise ModelError(f"the card {path} is not text (byte {error.start} is not UTF-8)") from None
+    except json.JSONDecodeError as error:
+        raise ModelError(f"the card {path} is not valid JSON ({error.msg}: line {error.lineno}, "
+                         f"column {error.colno})") from None
+    except (OSError, ValueError) as error:
+        raise ModelError(f"the card {path} cannot be read ({bot_common.why(error)})") from None
+    if not isinstance(card, dict):
+        raise ModelError(f"the card {path} holds JSON of a {type(card).__name__}, not the object of a card")
+    return card
 
 
 def check_model_file(path):
@@ -348,6 +367,8 @@ def check_model_file(path):
     hint = "train one with bot_6_train.py, or use the shipped models/SpaceInvaders-v0.safetensors"
     if os.path.isdir(path):
         raise ModelError(f"model file {path} is a folder: give a .safetensors file in it")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise ModelError(f"model file {path} is not a regular file (a device or a pipe, not a saved model): {hint}")
     if not os.path.isfile(path):
         unexpanded = " (no file matched the pattern)" if any(c in path for c in "*?[") else ""
         raise ModelError(f"model file {path} not found{unexpanded}: {hint}")
@@ -372,7 +393,7 @@ def load_model(path, device="cpu"):
         raise ModelError(f"{path} is a safetensors file but not a {FORMAT} model: {hint}")
     try:
         # files older than the choice of screen saw the last frame
-        network = build_network(json.loads(metadata["network"]), screen=metadata.get("screen", "last"))
+        network = network_from_config(json.loads(metadata["network"]), screen=metadata.get("screen", "last"))
     except (KeyError, ValueError, TypeError):
         raise ModelError(f"{path} has no valid network description in its metadata: {hint}") from None
     expected = network.state_dict()

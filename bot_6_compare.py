@@ -5,7 +5,7 @@ they call best is an optimistic pick. This plays every candidate on the same see
 of them and on seeds the run's evaluations never use (they use 10,000 and up), ranks them, and
 says by how many standard errors of the difference the first leads each of the others:
 
-    python bot_6_compare.py models/evaluated/step-*.safetensors models/last.safetensors --episodes 32
+    python bot_6_compare.py runs/mine/evaluated/step-*.safetensors runs/mine/last.safetensors --episodes 32
 """
 
 import bot_common  # first, so that a Ctrl-C while torch loads ends in one line
@@ -19,7 +19,7 @@ import time
 
 import atari_model
 import bot_6_dqn
-import progress_file
+import games_file
 
 NUM_EPISODES = 32  # games per candidate: a 32-game mean has a standard error near 50, enough to drop the weak
 SEED = 1000  # outside the seeds of the training run's own evaluations (10,000 and up)
@@ -57,18 +57,18 @@ def result_line(result):
 
 
 def compare(paths, episodes, seed, env_id=bot_6_dqn.ENV_ID, epsilon=bot_6_dqn.EVAL_EPSILON, device="cpu",
-            max_steps=None, on_result=None, screen="model", bf16=False, progress=None, n_act_taus=None):
+            max_steps=None, on_result=None, screen="model", bf16=False, kept_games=None, n_act_taus=None):
     """Play `episodes` games of every model in `paths`, each on the same seeds; return their
     summaries, best mean first. Every file is loaded (and checked) before any game is played.
     screen: "model" (each network sees the screen it was trained on) or a key of SCREENS; bf16:
-    the forward passes in bf16 autocast. progress: a progress_file.ProgressFile to keep the games
+    the forward passes in bf16 autocast. kept_games: a games_file.GamesFile to keep the games
     in and go on from (the models it holds as played out are not played again). n_act_taus: IQN
     networks act on that many fractions (None: each its own)."""
     networks = [bot_6_dqn.show_screen(atari_model.load_model(path, device), screen, n_act_taus) for path in paths]
     results = []
     for index, (path, network) in enumerate(zip(paths, networks)):
-        scores, _ = progress_file.play_once(progress, index, lambda: bot_6_dqn.play(
-            network, episodes, seed, env_id, epsilon, device, max_steps, bf16=bf16, progress=progress))
+        scores, _ = games_file.play_once(kept_games, index, lambda: bot_6_dqn.play(
+            network, episodes, seed, env_id, epsilon, device, max_steps, bf16=bf16, kept_games=kept_games))
         results.append(summarize(path, scores))
         if on_result:
             on_result(results[-1])
@@ -96,28 +96,28 @@ def main(argv=None):
     args = parse_args(argv)
     start = time.perf_counter()
     try:
-        for path in args.models:  # before their cards are read and the progress file hashes them
+        for path in args.models:  # before their cards are read and the games file hashes them
             atari_model.check_model_file(path)
         device = bot_6_dqn.prepare_play(args, args.models)
-        progress = bot_6_dqn.open_progress(args, args.models, device)
-        with progress_file.stops_caught(progress):
+        kept_games = bot_6_dqn.open_games_file(args, args.models, device)
+        with games_file.stops_caught(kept_games):
             ranking = compare(args.models, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps,
                               on_result=lambda result: print(result_line(result), flush=True), screen=args.screen,
-                              bf16=args.bf16, progress=progress, n_act_taus=args.n_act_taus)
-    except progress_file.Stopped:
+                              bf16=args.bf16, kept_games=kept_games, n_act_taus=args.n_act_taus)
+    except games_file.Stopped:
         bot_6_dqn.stopped(args)
-    except KeyboardInterrupt:  # without a progress file: nothing is kept
+    except KeyboardInterrupt:  # without a games file: nothing is kept
         bot_6_dqn.interrupted()
     except bot_common.UserError as error:
         bot_common.fail(str(error))
-    seconds = time.perf_counter() - start if progress is None else progress.seconds()
+    seconds = time.perf_counter() - start if kept_games is None else kept_games.seconds()
     print(f"Ranking, {args.episodes} games each on seed {args.seed} (mean ± standard error), {seconds:.0f} s:")
     for place, result in enumerate(ranking, 1):
         print(f"{place:3d}. {result_line(result)}")
     for place, result in enumerate(ranking[1:], 2):
         print(lead_line(place, ranking[0], result))
-    if progress is not None:  # the games are done and reported: nothing is left to go on from
-        progress.remove()
+    if kept_games is not None:  # the games are done and reported: nothing is left to go on from
+        kept_games.remove()
     return ranking
 
 

@@ -5,6 +5,7 @@ import bot_common  # first, so that a Ctrl-C while torch loads ends in one line
 if __name__ == "__main__":
     bot_common.stop_quietly_while_loading()
 
+import json
 import os
 import signal
 import sys
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 
 import atari_model
-import progress_file
+import games_file
 import side_by_side
 
 ENV_ID = "SpaceInvaders-v0"  # the tutorial's game: sticky actions 0.25, 2-4 frames per step
@@ -35,7 +36,7 @@ def predict_quantiles(network, frames, bf16=False):
 
 def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="cpu",
          max_steps=None, record=None, on_game_end=None, on_frames=None, show_values=False, bf16=False,
-         progress=None):
+         kept_games=None):
     """Play `episodes` full games side by side; return (scores in game order, frames played).
 
     Up to MAX_PARALLEL games run at once (side_by_side.Games: one environment each, seeded once
@@ -47,9 +48,10 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     show_values: the video shows beside each screen the quantiles the network predicts for each
     action (value_panel.py). The games show the screen the network was trained on
     (network.screen). bf16: the forward pass in bf16 autocast (the weights stay float32).
-    progress: a progress_file.ProgressFile that the games are written to every few minutes and on
-    Ctrl-C or SIGTERM (then progress_file.Stopped is raised), and that they go on from if it holds
-    games in progress.
+    kept_games: a games_file.GamesFile that keeps the actions of the steps, written every few
+    minutes and on Ctrl-C or SIGTERM (then games_file.Stopped is raised); where it holds games
+    in progress, their steps are played again first (reported as the unbroken run did), and the
+    games go on from there.
     """
     games = side_by_side.Games(env_id, network.screen, episodes, seed, MAX_PARALLEL, max_steps)
     if network.n_actions != games.n_actions:
@@ -58,12 +60,11 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
             f"the model has {network.n_actions} actions but {env_id} has {games.n_actions}: pick its own --env")
     rng = np.random.default_rng(seed)
     video, values = [games.first_screen] if record else [], []  # game 0's screens; its predictions and actions
-    if progress is not None and progress.in_progress is not None:  # go on where the last run stopped
-        rng, kept = progress.restore(games.envs, games.stack)
-        games.put_back(kept)
+    if kept_games is not None:  # the steps an earlier run played, played again; those from now on, kept
+        kept_games.follow(games, rng, on_game_end, on_frames)
     while games.active:
-        if progress is not None and progress.due():  # the games as they stand, every few minutes and at a stop
-            progress.save(games.envs, games.stack, rng, games.bookkeeping())
+        if kept_games is not None and kept_games.due():  # the games as they stand, every few minutes and at a stop
+            kept_games.save()
         quantiles = predict_quantiles(network, torch.from_numpy(games.stack.frames[games.active]).to(device), bf16)
         actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
         explore = rng.random(len(actions)) < epsilon
@@ -81,7 +82,7 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
 
             video = value_panel.annotate(video, values, action_names)
         write_video(record, video)
-    return games.scores, games.frames
+    return games.scores(), games.frames
 
 
 def write_video(path, rgb_frames):
@@ -208,7 +209,7 @@ def add_play_options(parser):
     parser.add_argument("--n-act-taus", type=bot_common.positive_int, default=None, metavar="K",
                         help="IQN networks: Q(s, a) as the mean of the quantiles at K evenly spaced fractions "
                              "(default: the network's own, 32 for the shipped one; fewer cost less)")
-    parser.add_argument("--progress-file", metavar="PATH", default=None,
+    parser.add_argument("--games-file", metavar="PATH", default=None,
                         help="keep the games in progress in PATH (every 5 minutes, and on Ctrl-C or kill): "
                              "the same command run again goes on from them; removed when the games are done")
 
@@ -225,17 +226,41 @@ def show_screen(network, screen, n_act_taus=None):
     return network
 
 
+def card_game(path, strict=False):
+    """The game a model's card names (ENV_ID where it names none, or there is no card). UserError for a
+    card that names something else than an id; for one that cannot be read, too where strict (for
+    --save-score), else None (the game is not known) and why on stderr."""
+    try:
+        card = atari_model.read_card_strictly(path)
+    except atari_model.ModelError as error:
+        if strict:  # --save-score would write it anew, and lose what it holds
+            raise bot_common.UserError(f"--save-score: {error}; it is left as it is: mend it, or move it away, "
+                                       "then play again") from None
+        print(f"note: {error}: the game it was trained on is not known", file=sys.stderr)
+        return None
+    game = card.get("env", ENV_ID)
+    if not isinstance(game, str) or not game:
+        raise bot_common.UserError(f"the card {atari_model.card_path(path)} names the game {json.dumps(game)}, "
+                                   'not an environment id: mend its "env", or give --env')
+    return game
+
+
 def choose_game(args, model_paths):
     """args.env: --env where given, else the game the models' cards name (SpaceInvaders-v0 where a
-    card names none). A model played on another game than its card's is said so on stderr."""
-    games = {path: atari_model.read_card(path).get("env", ENV_ID) for path in model_paths}
+    card names none). Raises UserError for an unknown environment, and for a card that cannot be read
+    with --save-score, which would rewrite it. A model played on another game than its card's is
+    said so on stderr, once the game is known to exist."""
+    strict = getattr(args, "save_score", False)
+    games = {path: card_game(path, strict) for path in model_paths}
+    known = sorted({game for game in games.values() if game is not None})
     if args.env is None:
-        if len(set(games.values())) > 1:
-            raise bot_common.UserError(f"the models were trained on different games ({', '.join(sorted(set(games.values())))}):"
+        if len(known) > 1:
+            raise bot_common.UserError(f"the models were trained on different games ({', '.join(known)}):"
                                        " pick the one to play with --env")
-        args.env = next(iter(games.values()), ENV_ID)
+        args.env = known[0] if known else ENV_ID
+    bot_common.check_env_id(args.env)
     for path, game in games.items():
-        if game != args.env:
+        if game is not None and game != args.env:
             print(f"note: {path} was trained on {game}; it plays {args.env}, as --env asks", file=sys.stderr)
 
 
@@ -243,42 +268,80 @@ def prepare_play(args, model_paths=()):
     """Seeding, threads and memory, the device, the arithmetic (args.bf16) and the game (choose_game)
     of the play options; returns the device. Raises UserError for an unknown environment, a missing
     GPU or --precision bf16 on hardware without it."""
-    choose_game(args, model_paths)
+    choose_game(args, model_paths)  # the game checked to exist
     bot_common.seed_everything(args.seed)
     torch.set_num_threads(args.threads)
     atari_model.keep_freed_memory()  # each batch of games reuses the memory the last one freed
     device = atari_model.pick_device(args.device)
     side_by_side = min(args.episodes, MAX_PARALLEL)
     args.bf16 = atari_model.use_bf16(args.precision, device) and (args.precision == "bf16" or side_by_side > 1)
-    bot_common.check_env_id(args.env)
     return device
 
 
 def games_identity(args, model_paths, device):
-    """What fixes the games a command plays, as a --progress-file names it: a run that goes on
+    """What fixes the games a command plays, as a --games-file names it: a run that goes on
     from the file must ask for the same games."""
-    return {"models": [progress_file.file_digest(path) for path in model_paths], "env": args.env,
+    return {"models": [games_file.file_digest(path) for path in model_paths], "env": args.env,
             "seed": args.seed, "episodes": args.episodes, "epsilon": args.epsilon, "max_steps": args.max_steps,
             "screen": args.screen, "n_act_taus": args.n_act_taus, "arithmetic": atari_model.arithmetic(args.bf16),
             "device": device.type}
 
 
-def open_progress(args, model_paths, device):
-    """The --progress-file of the command (None without one); says on stderr what it goes on from."""
-    progress = progress_file.open_progress(args.progress_file, games_identity(args, model_paths, device))
-    if progress is not None and progress.going_on_line():
-        print(progress.going_on_line(), file=sys.stderr)
-    return progress
+def open_games_file(args, model_paths, device):
+    """The --games-file of the command (None without one); says on stderr what it goes on from."""
+    kept_games = games_file.open_games_file(args.games_file, games_identity(args, model_paths, device))
+    if kept_games is not None and kept_games.going_on_line():
+        print(kept_games.going_on_line(), file=sys.stderr)
+    return kept_games
 
 
-def interrupted():
-    bot_common.fail("interrupted: the games so far are not kept (--progress-file PATH keeps them, to go on from)",
+def interrupted(record=None):
+    """Ctrl-C without a games file. With --record, which refuses one, no video was written either."""
+    if record is None:
+        bot_common.fail("interrupted: the games so far are not kept (--games-file PATH keeps them, to go on from)",
+                        code=130)
+    older = " (an older file there is left as it was)" if os.path.exists(record) else ""
+    bot_common.fail(f"interrupted: the games so far are not kept, and --record {record} was not written{older}",
                     code=130)
 
 
 def stopped(args):
-    bot_common.fail(f"stopped: the games so far are kept in {args.progress_file}; run the same command "
+    bot_common.fail(f"stopped: the games so far are kept in {args.games_file}; run the same command "
                     f"again to go on from them", code=130)
+
+
+def check_score_card(args):
+    """--save-score, before the games: the card must be the model's own game's, read (one that cannot
+    be read is left as it is: choose_game refuses it) and replaceable (a read-only folder, a full disk)."""
+    path, own_game = atari_model.card_path(args.model), card_game(args.model, strict=True)
+    if args.env != own_game:  # the card's score is of its own game
+        raise bot_common.UserError(f"--save-score records the model's score on {own_game}, its own game: "
+                                   f"leave out --env {args.env}")
+    card = atari_model.read_card_strictly(args.model)
+    try:  # room for the card as it will be, with its score
+        bot_common.check_room(path, len(json.dumps(card, indent=2)) + 1024)
+    except OSError as error:
+        raise bot_common.UserError(f"--save-score: the card {path} cannot be replaced ({bot_common.why(error)}): "
+                                   "no game was played; free space there, or copy the model where it can be") from None
+
+
+def save_score(args, scores):
+    """Write the games' score into the model's card, as the card is now; one line where it cannot be
+    (the card left as it was, the score said in the line)."""
+    path, summary = atari_model.card_path(args.model), score_summary(scores)
+    score = {"env": args.env, "games": args.episodes, "seed": args.seed, "epsilon": args.epsilon,
+             "arithmetic": atari_model.arithmetic(args.bf16), **summary,
+             "mean": round(summary["mean"], 2), "std": round(summary["std"], 2)}
+    lost = f"the score, not saved: mean {score['mean']:.2f}, std {score['std']:.2f} over {len(scores)} games"
+    try:
+        card = atari_model.read_card_strictly(args.model)  # another program may have changed it meanwhile
+        atari_model.write_card(args.model, dict(card, score=score))
+    except atari_model.ModelError as error:
+        bot_common.fail(f"--save-score: {error}; it is left as it is; {lost}")
+    except OSError as error:
+        bot_common.fail(f"--save-score: the card {path} could not be written ({bot_common.why(error)}); "
+                        f"it is left as it was; {lost}")
+    print(f"score written into {path}", file=sys.stderr)
 
 
 def parse_args(argv):
@@ -293,14 +356,16 @@ def parse_args(argv):
     parser.add_argument("--save-score", action="store_true",
                         help="write the measured mean and standard deviation into the model's JSON card")
     args = parser.parse_args(argv)
-    if args.record:  # checked before the games: a video that cannot be written would waste them
+    if args.record is not None:  # checked before the games: a video that cannot be written would waste them
+        if not args.record.strip():
+            parser.error(f"--record {args.record!r} names no file: give a path ending in .mp4, .avi or .gif")
         if os.path.splitext(args.record)[1].lower() not in (".mp4", ".avi", ".gif"):
             parser.error("--record needs a path ending in .mp4, .avi or .gif")
         problem = bot_common.output_problem(args.record)
         if problem:
             parser.error(f"--record {args.record}{problem}")
-    if args.record and args.progress_file:
-        parser.error("--record keeps the video in memory, which a stop would lose: leave out --progress-file")
+    if args.record and args.games_file:
+        parser.error("--record keeps the video in memory, which a stop would lose: leave out --games-file")
     if args.show_values and not args.record:
         parser.error("--show-values draws on the video: give --record PATH too")
     if args.save_score and (args.screen != "model" or args.n_act_taus is not None):
@@ -316,42 +381,35 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         device = prepare_play(args, [args.model])  # a missing model is said by load_model, below
-        own_game = atari_model.read_card(args.model).get("env", ENV_ID)
-        if args.save_score and args.env != own_game:  # the card's score is of its own game
-            raise bot_common.UserError(f"--save-score records the model's score on {own_game}, its own game: "
-                                       f"leave out --env {args.env}")
+        if args.save_score:
+            check_score_card(args)
         network = show_screen(atari_model.load_model(args.model, device), args.screen, args.n_act_taus)
-        progress = open_progress(args, [args.model], device)
+        kept_games = open_games_file(args, [args.model], device)
         start = time.perf_counter()
-        if progress is not None:  # the games that ended before the stop, reported again
-            for score in progress.ended_scores(0):
+        if kept_games is not None:  # the games that ended before the stop, reported again
+            for score in kept_games.ended_scores(0):
                 print_reward(score)
-        with progress_file.stops_caught(progress), GamesBar(args.episodes) as bar:
-            scores, frames = progress_file.play_once(progress, 0, lambda: play(
+        with games_file.stops_caught(kept_games), GamesBar(args.episodes) as bar:
+            scores, frames = games_file.play_once(kept_games, 0, lambda: play(
                 network, args.episodes, args.seed, args.env, args.epsilon, device, args.max_steps, args.record,
                 on_game_end=bar.game_ended, on_frames=bar.update, show_values=args.show_values, bf16=args.bf16,
-                progress=progress))
-    except progress_file.Stopped:
+                kept_games=kept_games))
+    except games_file.Stopped:
         stopped(args)
-    except KeyboardInterrupt:  # without a progress file: nothing is kept
-        interrupted()
+    except KeyboardInterrupt:  # without a games file: nothing is kept
+        interrupted(args.record)
     except bot_common.UserError as error:
         bot_common.fail(str(error))
-    seconds = time.perf_counter() - start if progress is None else progress.seconds()
+    seconds = time.perf_counter() - start if kept_games is None else kept_games.seconds()
     if args.record:
         print(f"video of the first game written to {os.path.abspath(args.record)}", file=sys.stderr)
     bot_common.print_game_rewards(scores)
     print("Played %d frames in %.1f s: %.0f frames/s, %s"
           % (frames, seconds, frames / seconds, atari_model.arithmetic(args.bf16)))
     if args.save_score:
-        card = atari_model.read_card(args.model)
-        summary = score_summary(scores)
-        card["score"] = {"env": args.env, "games": args.episodes, "seed": args.seed, "epsilon": args.epsilon,
-                         "arithmetic": atari_model.arithmetic(args.bf16), **summary,
-                         "mean": round(summary["mean"], 2), "std": round(summary["std"], 2)}
-        atari_model.write_card(args.model, card)
-    if progress is not None:  # the games are done and reported: nothing is left to go on from
-        progress.remove()
+        save_score(args, scores)
+    if kept_games is not None:  # the games are done and reported: nothing is left to go on from
+        kept_games.remove()
     return scores
 
 

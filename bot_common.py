@@ -1,14 +1,16 @@
 """What every bot shares: seeding, the tutorial's report lines, common options, exact FrozenLake evaluation."""
 
+# Only quick modules at the top: bot_6_dqn.py and bot_6_compare.py import this one first, then make
+# a Ctrl-C while the heavy ones load end in one line (stop_quietly_while_loading); numpy (0.15 s or
+# more) is imported by the functions that use it.
 import argparse
+import errno
 import os
 import random
 import re
 import signal
 import sys
 import tempfile
-
-import numpy as np
 
 FROZEN_LAKE_IDS = {"4x4": "FrozenLake-v1", "8x8": "FrozenLake8x8-v1"}  # 100 and 200 steps per episode
 
@@ -26,6 +28,8 @@ def seed_everything(seed):
 
     torch is seeded when the script uses it: the tabular bots do not pay for importing it.
     """
+    import numpy as np
+
     random.seed(seed)
     np.random.seed(seed)
     if "torch" in sys.modules:
@@ -67,18 +71,41 @@ def why(error):
     """An exception in a few words, for a one-line error: the OS's reason where there is one."""
     text = str(getattr(error, "strerror", None) or (str(error).splitlines() or [type(error).__name__])[0])
     quoted = re.search(r'message: "([^"]+)"', text)  # safetensors wraps the OS's reason in its own words
-    return (quoted.group(1) if quoted else text)[:80]
+    text = quoted.group(1) if quoted else text
+    return text if len(text) <= 100 else text[:100].rsplit(" ", 1)[0] + " ..."  # a long one cut between words
 
 
-def output_problem(path):
-    """Why `path` cannot take an output file (a folder; a folder missing or not writable), or None."""
+def check_room(path, size=0):
+    """Raise OSError unless the folder of `path` takes a new file of `size` bytes beside it: one is
+    made there, written, synced and removed. The one test that tells true: os.access passes root in a
+    read-only folder (and a read-only mount fails it only for some), and says nothing of a full disk."""
+    fd, probe = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".tmp-")
+    try:
+        left = b" " * size
+        while left:
+            left = left[os.write(fd, left):]
+        try:
+            os.fsync(fd)  # where space is found only as the data goes to disk (NFS, some FUSE)
+        except OSError as error:
+            if error.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):  # a folder that cannot sync
+                raise
+    finally:
+        os.close(fd)
+        os.remove(probe)
+
+
+def output_problem(path, size=0):
+    """Why `path` cannot take an output file (a folder; a folder missing, not writable or without
+    room for `size` bytes), or None."""
     folder = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
         return " is a folder: give a file name in it"
     if not os.path.isdir(folder):
         return f": the folder {folder} does not exist; create it first"
-    if not os.access(folder, os.W_OK):
-        return f": the folder {folder} cannot be written to"
+    try:
+        check_room(path, size)
+    except OSError as error:
+        return f": the folder {folder} cannot be written to ({why(error)})"
     return None
 
 
@@ -120,6 +147,8 @@ def report_line(rewards, episode):
     included (the single window of all episodes while there are fewer than 100);
     Average: mean of all episodes.
     """
+    import numpy as np
+
     rewards = np.asarray(rewards, dtype=float)
     window = min(100, len(rewards))
     sums = np.convolve(rewards, np.ones(window), mode="valid")
@@ -158,6 +187,8 @@ def _success_within_limit(env, choose):
     success_k(s) = sum over (p, s', r, terminated) in P[s][a] of p * (1 if r > 0 else
     (0 if terminated else success_{k-1}(s'))), with a = choose(s, success_{k-1}), success_0 = 0.
     """
+    import numpy as np
+
     model = env.unwrapped.P
     n_states = env.observation_space.n
     n_actions = env.action_space.n
@@ -180,6 +211,8 @@ def _success_within_limit(env, choose):
 
 def greedy_success(env, q_table):
     """Exact probability that the greedy policy argmax_a Q[s, a] reaches the goal in time."""
+    import numpy as np
+
     policy = np.argmax(np.asarray(q_table), axis=1)
     rows = np.arange(len(policy))
     return _success_within_limit(env, lambda values: values[rows, policy])
@@ -267,9 +300,49 @@ def make_parser(description, episodes, seed=0):
 
 def quit_quietly_when_output_closes():
     """Let a script whose output is piped into `head` (or any reader that stops early) end
-    silently, as other command-line tools do, instead of with a BrokenPipeError traceback."""
+    silently, as other command-line tools do, instead of with a BrokenPipeError traceback; and one
+    whose output cannot be written (redirected to a full disk) end in one line (OutputGuard)."""
     if hasattr(signal, "SIGPIPE"):  # not on Windows, where there is no such signal
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    if not isinstance(sys.stdout, OutputGuard) and sys.stdout is not None:
+        sys.stdout = OutputGuard(sys.stdout)
+
+
+class OutputGuard:
+    """sys.stdout, each line written through at once: where it cannot be (a full disk, an I/O error),
+    the script ends with one line on stderr and exit 1, at the print that failed, instead of a
+    traceback there or at the exit's flush. What was not written goes to the null device."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text):
+        try:
+            written = self.stream.write(text)
+            self.stream.flush()
+            return written
+        except OSError as error:
+            self.failed(error)
+
+    def flush(self):
+        try:
+            self.stream.flush()
+        except OSError as error:
+            self.failed(error)
+
+    def failed(self, error):
+        try:  # the buffer still holds what failed: the exit's flush would fail on it again
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self.stream.fileno())
+            os.close(null)
+        except (OSError, ValueError, AttributeError):
+            pass
+        if isinstance(error, BrokenPipeError) or getattr(error, "errno", None) == errno.EPIPE:
+            raise SystemExit(1)  # the reader stopped: nothing to say (where SIGPIPE does not end the script)
+        fail(f"the output could not be written ({why(error)})")
+
+    def __getattr__(self, name):  # fileno, isatty, encoding, ...: the stream's
+        return getattr(self.stream, name)
 
 
 def stop_quietly_while_loading():
