@@ -2,6 +2,7 @@
 
 import os
 import pickle
+import platform
 import re
 
 import numpy as np
@@ -52,11 +53,31 @@ def test_shipped_model_plays_a_capped_game(run):
 
 
 def test_shipped_model_card_is_true():
+    """The card names the network in the file, and the preprocessing that play gives it: the
+    colour conversion and the resizing it names, done with OpenCV here, are what preprocess()
+    does; the stack begins as it says; the screen it names is the one make_env shows."""
+    import cv2
+
     card = atari_model.read_card(SHIPPED)
+    network = atari_model.load_model(SHIPPED)
     assert card["env"] == "SpaceInvaders-v0"
-    assert card["network"] == atari_model.load_model(SHIPPED).config()
-    screen = atari_model.load_model(SHIPPED).screen
-    assert card["preprocessing"] == dict(atari_model.PREPROCESSING, screen=atari_model.SCREENS[screen])
+    assert card["network"] == network.config()
+    said = card["preprocessing"]
+    assert set(said) == {"frame_size", "stack", "colour", "resize", "stack_start", "screen"}
+    named = lambda text: getattr(cv2, re.fullmatch(r".*\bcv2\.(\w+)\)?", text).group(1))
+    frame = np.random.default_rng(0).integers(0, 256, (210, 160, 3), dtype=np.uint8)
+    by_card = cv2.resize(cv2.cvtColor(frame, named(said["colour"])), (said["frame_size"], said["frame_size"]),
+                         interpolation=named(said["resize"]))
+    small = atari_model.preprocess(frame)
+    assert np.array_equal(small, by_card)
+    stack = atari_model.FrameStack(1)
+    stack.reset(0, small)
+    assert said["stack_start"] == "first frame repeated" and stack.frames.shape[1] == said["stack"]
+    assert all(np.array_equal(stack.frames[0, k], small) for k in range(said["stack"]))
+    env = atari_model.make_env(card["env"], network.screen)
+    averaged = env.unwrapped.ale.getBool("color_averaging")
+    env.close()
+    assert said["screen"] == atari_model.SCREENS["average" if averaged else "last"]
     assert card["trained_frames"] > 0 and card["training_hours"] > 0
 
 
@@ -111,18 +132,50 @@ def test_model_files_keep_their_screen(run_here, tmp_path):
         atari_model.load_model(odd)
     refused = run_here("bot_6_dqn.py", "--model", path, "--screen", "last", "--save-score")
     assert refused.returncode == 2 and "--save-score" in refused.stderr.strip().splitlines()[-1]
-    # by default a network sees the screen it was trained on
-    shown = {screen: run_here("bot_6_dqn.py", "--model", path, "--screen", screen, "--episodes", 1,
-                              "--max-steps", 300, "--epsilon", 0).stdout for screen in ("average", "model")}
-    assert shown["model"].splitlines()[:-1] == shown["average"].splitlines()[:-1]  # the timing line aside
+    # by default a network sees the screen it was trained on; --screen last shows it another (the
+    # video holds the screens the network was shown)
+    shown, seen = {}, {}
+    for screen in ("model", "average", "last"):
+        video = tmp_path / f"{screen}.mp4"
+        played = run_here("bot_6_dqn.py", "--model", path, "--screen", screen, "--episodes", 1, "--max-steps", 60,
+                          "--epsilon", 0, "--record", video)
+        shown[screen], seen[screen] = play_lines(played, 1)[1][:-1], video_frames(video)  # the timing line aside
+        assert len(seen[screen]) == 61
+    assert shown["model"] == shown["average"]
+    assert all(np.array_equal(a, b) for a, b in zip(seen["model"], seen["average"]))
+    assert sum(not np.array_equal(a, b) for a, b in zip(seen["model"], seen["last"])) > 10
     not_atari = run_here("bot_6_dqn.py", "--env", "FrozenLake-v1", "--model", path, "--episodes", 1)
     assert not_atari.returncode == 1 and "not an Atari game" in not_atari.stderr.strip().splitlines()[-1]
 
 
-def test_same_seed_same_play(run_here):
-    first = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 100, "--seed", 1).stdout.splitlines()[:-1]
-    again = run_here("bot_6_dqn.py", "--episodes", 2, "--max-steps", 100, "--seed", 1).stdout.splitlines()[:-1]
-    assert first == again
+def video_frames(path):
+    """Every frame of a video, as OpenCV decodes it (BGR)."""
+    import cv2
+
+    capture, frames = cv2.VideoCapture(str(path)), []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            return frames
+        frames.append(frame)
+
+
+def test_same_seed_same_play_another_seed_other_games(run_here, tmp_path):
+    """The scores and the emulator frames (sticky actions and 2-4 frames a step are random) of two
+    games: the same for the same --seed, others for another. Played by a cheap network: the seed
+    reaches the games the same way whatever the network."""
+    model = tmp_path / "m.safetensors"
+    torch.manual_seed(0)
+    atari_model.save_model(atari_model.QNetwork(6, 5, screen="average"), str(model), {"env": "SpaceInvaders-v0"})
+
+    def games(seed):
+        scores, lines = play_lines(run_here("bot_6_dqn.py", "--model", model, "--episodes", 2, "--max-steps", 50,
+                                            "--epsilon", 0.1, "--seed", seed), 2)
+        return scores, int(SPEED.match(lines[-1]).group(1))
+
+    first = games(1)
+    assert games(1) == first
+    assert games(2) != first
 
 
 def test_record_video(run_here, tmp_path):
@@ -264,7 +317,7 @@ def test_compare_checks_every_file_first(run_here, tmp_path):
     folder.mkdir()
     for path, message in ((tmp_path / "missing.safetensors", "not found: train one"), (folder, "is a folder"),
                           (folder / "step-*.safetensors", "not found (no file matched the pattern)")):
-        for progress in ([], ["--progress-file", tmp_path / "games.safetensors"]):
+        for progress in ([], ["--games-file", tmp_path / "games.safetensors"]):
             result = run_here("bot_6_compare.py", SHIPPED, path, "--episodes", 2, "--threads", 1, *progress)
             assert result.returncode == 1 and result.stdout == "" and "Traceback" not in result.stderr
             assert result.stderr.strip() == f"error: model file {path} {message}" or \
@@ -312,7 +365,7 @@ def test_impala_torso_for_either_head(head, tmp_path):
     """IMPALA's residual torso gives 32 x 11 x 11 features to either head; its file names it and loads back."""
     torch.manual_seed(0)
     config = {"n_actions": 6, "n_quantiles": 4} if head == "qr" else {"n_actions": 6, "head": "iqn", "embedding_dim": 16, "n_act_taus": 4}
-    network = atari_model.build_network(dict(config, torso="impala"), screen="average")
+    network = atari_model.network_from_config(dict(config, torso="impala"), screen="average")
     features = network.torso[:-2] if head == "qr" else network.torso  # the QR torso ends in its 512-unit layer
     frames = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8)
     assert features(atari_model.as_input(frames)).shape == (2, 3872)
@@ -328,10 +381,10 @@ def test_impala_torso_for_either_head(head, tmp_path):
     loaded = atari_model.load_model(path)
     assert loaded.config() == dict(config, torso="impala")
     assert torch.equal(loaded.q_values(frames), network.q_values(frames))
-    nature = atari_model.build_network(config)  # files that name no torso hold the Nature one
+    nature = atari_model.network_from_config(config)  # files that name no torso hold the Nature one
     assert "torso" not in nature.config() and len([m for m in nature.modules() if isinstance(m, torch.nn.Conv2d)]) == 3
     with pytest.raises(ValueError, match="unknown torso"):
-        atari_model.build_network(dict(config, torso="resnet50"))
+        atari_model.network_from_config(dict(config, torso="resnet50"))
 
 
 def test_the_progress_of_the_games_counts_every_frame(tmp_path, capsys):
@@ -409,26 +462,45 @@ def test_the_panel_marks_the_action_taken_and_each_mean():
     assert means == sorted(means)  # higher means further right
 
 
-FAST_BF16 = atari_model.use_bf16("auto", torch.device("cpu"))
+def cpu_flags():
+    """The CPU's feature flags, from /proc/cpuinfo (Linux); None elsewhere."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), None)
+    except OSError:
+        return None
 
 
-def test_precision_is_bf16_where_fast_and_games_run_side_by_side(run_here):
-    """--precision auto: bf16 on a CPU with fast bf16 when two or more games share a forward pass;
-    float32 for one game alone, and everywhere with --precision fp32."""
+def test_precision_is_bf16_where_fast_and_games_run_side_by_side(run_here, tmp_path, monkeypatch):
+    """--precision auto: bf16 where the CPU is fast at it (what torch's oneDNN finds, faked here
+    both ways) and two or more games share a forward pass; float32 for one game alone, and
+    everywhere with --precision fp32; --precision bf16 refused where bf16 would be emulated. The
+    finding itself agrees with the CPU's flags where they settle it."""
+    model = tmp_path / "m.safetensors"
+    atari_model.save_model(atari_model.QNetwork(6, 5), str(model), {"env": "SpaceInvaders-v0"})
+
     def arithmetic(*args):
-        result = run_here("bot_6_dqn.py", "--max-steps", 10, *args)
+        result = run_here("bot_6_dqn.py", "--model", model, "--device", "cpu", "--max-steps", 10, *args)
         assert result.returncode == 0, result.stderr
         return SPEED.match(result.stdout.splitlines()[-1]).group(2)
 
-    assert arithmetic("--episodes", 2) == ("bf16 autocast" if FAST_BF16 else "float32")
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: True)
+    assert arithmetic("--episodes", 2) == "bf16 autocast"
     assert arithmetic("--episodes", 1) == "float32"
     assert arithmetic("--episodes", 2, "--precision", "fp32") == "float32"
-    if FAST_BF16:
-        assert arithmetic("--episodes", 1, "--precision", "bf16") == "bf16 autocast"
-    else:
-        refused = run_here("bot_6_dqn.py", "--episodes", 2, "--precision", "bf16")
-        assert refused.returncode == 1 and "Traceback" not in refused.stderr
-        assert "no fast bf16 arithmetic" in refused.stderr.strip().splitlines()[-1]
+    assert arithmetic("--episodes", 1, "--precision", "bf16") == "bf16 autocast"
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    assert arithmetic("--episodes", 2) == "float32"
+    refused = run_here("bot_6_dqn.py", "--model", model, "--device", "cpu", "--episodes", 2, "--precision", "bf16")
+    assert refused.returncode == 1 and "Traceback" not in refused.stderr
+    assert "no fast bf16 arithmetic" in refused.stderr.strip().splitlines()[-1]
+    monkeypatch.undo()
+    fast, flags = atari_model.use_bf16("auto", torch.device("cpu")), cpu_flags()
+    if flags is not None and {"amx_bf16", "avx512_bf16"} & flags:
+        assert fast
+    if flags is not None and platform.machine() == "x86_64" and not any(
+            flag.startswith(("avx512", "amx", "avx_ne_convert")) for flag in flags):
+        assert not fast  # AVX2 only: bf16 would be emulated, slower than float32
 
 
 def test_bf16_play_chooses_the_float32_actions_on_real_screens():
@@ -482,7 +554,7 @@ def test_a_video_the_disk_cannot_hold_is_refused_and_the_older_one_kept(tmp_path
 
 @pytest.mark.parametrize("after", [1.5, 6.0])
 def test_ctrl_c_ends_play_in_one_line(tmp_path, after):
-    """Ctrl-C while torch loads, or during the games without a progress file: one line, exit 130."""
+    """Ctrl-C while torch loads, or during the games without a games file: one line, exit 130."""
     import signal
     import subprocess
     import sys
@@ -496,7 +568,7 @@ def test_ctrl_c_ends_play_in_one_line(tmp_path, after):
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
     assert stderr.strip().splitlines()[-1] in (
         "error: interrupted while loading, before anything began",
-        "error: interrupted: the games so far are not kept (--progress-file PATH keeps them, to go on from)")
+        "error: interrupted: the games so far are not kept (--games-file PATH keeps them, to go on from)")
 
 
 def test_save_score_refuses_capped_games_and_another_game(run_here, tmp_path):
@@ -513,9 +585,20 @@ def test_a_model_plays_the_game_its_card_names(run_here, tmp_path):
     torch.manual_seed(0)
     breakout = str(tmp_path / "Breakout-v0.safetensors")
     atari_model.save_model(atari_model.QNetwork(4, 5), breakout, {"env": "Breakout-v0"})
-    played = run_here("bot_6_dqn.py", "--model", breakout, "--episodes", 1, "--max-steps", 30)
-    assert played.returncode == 0, played.stderr
-    assert "note:" not in played.stderr and len(play_lines(played, 1)[0]) == 1
+    video = tmp_path / "breakout.mp4"
+    played = run_here("bot_6_dqn.py", "--model", breakout, "--episodes", 1, "--max-steps", 30, "--record", video)
+    play_lines(played, 1)
+    assert "note:" not in played.stderr
+    # the game on the screen: the video's first frame is Breakout's first screen, not Space Invaders'
+    import cv2
+
+    first = cv2.cvtColor(video_frames(video)[0], cv2.COLOR_BGR2RGB).astype(np.float64)
+    apart = {}
+    for game in ("Breakout-v0", "SpaceInvaders-v0"):
+        env = atari_model.make_env(game, "last")
+        apart[game] = np.abs(first - env.reset(seed=1)[0]).mean()
+        env.close()
+    assert apart["Breakout-v0"] < 5 and apart["SpaceInvaders-v0"] > 20, apart  # video compression aside
     other = run_here("bot_6_dqn.py", "--model", breakout, "--env", "SpaceInvaders-v0", "--episodes", 1)
     assert other.returncode == 1
     assert f"note: {breakout} was trained on Breakout-v0; it plays SpaceInvaders-v0, as --env asks" in other.stderr
