@@ -45,7 +45,8 @@ def test_play_speed_times_the_emulation_and_the_play(capsys):
 
 
 def test_throughput_times_the_trainer_and_the_random_loop():
-    quick = ["--steps", "2400", "--learning-starts", "800", "--log-every", "400", "--batch-size", "4", "--threads", "1"]
-    assert throughput.trainer_speed(os.path.join(ROOT, "bot_6_train.py"), quick, past=1600) > 0
+    quick = ["--steps", "1600", "--learning-starts", "400", "--log-every", "400", "--batch-size", "4", "--num-envs", "4",
+             "--buffer-size", "4000", "--eval-games", "1", "--eval-max-steps", "50", "--threads", "1"]
+    assert throughput.trainer_speed(os.path.join(ROOT, "bot_6_train.py"), quick, past=800) > 0
     with_resets, steps_alone = throughput.random_loop("last", games=1)
     assert 0 < with_resets < steps_alone
