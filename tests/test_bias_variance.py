@@ -40,9 +40,13 @@ def test_tiny_run(tiny):
         assert 0.0 <= r["reached"] <= 1.0 and 0.0 <= r["final_mean"] <= 0.7442
 
 
-def test_same_seeds_same_csv(tiny, tmp_path):
+def test_same_seeds_same_csv_other_seeds_other_curves(tiny, tmp_path):
     run_tiny(tmp_path / "b")
     assert (tiny[0] / "curves.csv").read_text() == (tmp_path / "b" / "curves.csv").read_text()
+    with open(tiny[0] / "curves.csv", newline="") as f:
+        curves = list(csv.DictReader(f))
+    of_seed = lambda seed: [(r["learner"], r["episode"], r["greedy_success"]) for r in curves if r["seed"] == seed]
+    assert of_seed("0") != of_seed("1")  # a seed ignored would give each seed the same curves
 
 
 def test_parameter_counts_match_the_networks():
