@@ -313,11 +313,11 @@ def stopped(args):
 def check_score_card(args):
     """--save-score, before the games: the card must be the model's own game's, read (one that cannot
     be read is left as it is: choose_game refuses it) and replaceable (a read-only folder, a full disk)."""
-    path, own_game = atari_model.card_path(args.model), card_game(args.model, strict=True)
+    path, card = atari_model.card_path(args.model), atari_model.read_card_strictly(args.model)
+    own_game = card.get("env", ENV_ID)  # choose_game has checked it is an id
     if args.env != own_game:  # the card's score is of its own game
         raise bot_common.UserError(f"--save-score records the model's score on {own_game}, its own game: "
                                    f"leave out --env {args.env}")
-    card = atari_model.read_card_strictly(args.model)
     try:  # room for the card as it will be, with its score
         bot_common.check_room(path, len(json.dumps(card, indent=2)) + 1024)
     except OSError as error:

@@ -33,7 +33,6 @@ import json
 import os
 import signal
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -255,19 +254,16 @@ def check_new(path):
     folder = os.path.dirname(os.path.abspath(path))
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise bot_common.UserError(f"--games-file {path}: {folder} is a file, not a folder")
-    problem = bot_common.output_problem(path)
+    problem = bot_common.output_problem(path)  # it makes a file there and removes it: a read-only folder fails
     if problem:
         raise bot_common.UserError(f"--games-file {path}{problem}")
-    check_writable(path, "cannot be written", "give a path in a folder that can take it")
 
 
 def check_writable(path, cannot, advice):
     """Raise UserError where the folder of path cannot take a new file (a read-only folder): found
     now, not at the first write after minutes of games."""
     try:
-        fd, probe = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".tmp-")
-        os.close(fd)
-        os.remove(probe)
+        bot_common.check_room(path)
     except OSError as error:
         raise bot_common.UserError(f"--games-file {path} {cannot} ({bot_common.why(error)}): {advice}") from None
 

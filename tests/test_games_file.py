@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import tracemalloc
 
 import numpy as np
@@ -321,14 +322,14 @@ def test_a_games_file_is_refused_where_record_would_be(run_here, untrained, tmp_
     blocked.write_text("")
     read_only = tmp_path / "read-only"
     read_only.mkdir()
-    mkstemp = games_file.tempfile.mkstemp
+    mkstemp = tempfile.mkstemp
 
     def refusing(*args, dir=None, **kwargs):  # root writes in a chmod-ed folder: the folder's refusal is made up
         if dir == str(read_only):
             raise OSError(errno.EROFS, "Read-only file system")
         return mkstemp(*args, dir=dir, **kwargs)
 
-    monkeypatch.setattr(games_file.tempfile, "mkstemp", refusing)
+    monkeypatch.setattr(tempfile, "mkstemp", refusing)
     command = ["--model", untrained, "--episodes", 1, "--max-steps", 5, "--threads", 1]
     for path, message in ((tmp_path / "missing" / "games.safetensors",
                            f": the folder {tmp_path / 'missing'} does not exist; create it first"),
@@ -419,7 +420,7 @@ def test_a_games_file_that_cannot_be_written_is_refused_and_says_what_is_kept(un
         raise OSError(errno.EROFS, "Read-only file system")
 
     with monkeypatch.context() as patch:  # a read-only folder: found when the file is opened
-        patch.setattr(games_file.tempfile, "mkstemp", read_only)
+        patch.setattr(tempfile, "mkstemp", read_only)
         with pytest.raises(bot_common.UserError, match=r"cannot be written again \(Read-only file system\)"):
             games_file.GamesFile(path, identity)
 

@@ -29,6 +29,7 @@ starts, and one command replays it.
 """
 
 import argparse
+import functools
 import importlib
 import json
 import os
@@ -83,6 +84,7 @@ COMMAND_OPTIONS = (
 VARIANTS = ("training.prioritized_replay", "training.munchausen", "training.distill")  # each declares its OPTIONS
 
 
+@functools.cache  # the declarations are constants: what is made of them is asked for at every step
 def declared(hp=None):
     """Every option: this command's, the hyperparameters of bot_6_train.py (or of the module hp), the variants'."""
     hp = hp or importlib.import_module("bot_6_train")  # run as a script, bot_6_train is that module too
