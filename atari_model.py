@@ -206,10 +206,14 @@ TORSOS = {
               "blocks, 16, 32 and 32 channels (3872 features)",
     "impala-half": "IMPALA's residual network at half the channels: 8, 16 and 16 (1936 features; about "
                    "2.5 times cheaper to train in float32)",
+    "impala-pooled": "IMPALA's residual network, its 11x11 maps max-pooled to 6x6, as in Beyond The Rainbow "
+                     "(1152 features: the layers after it 3.4 times smaller)",
 }
 # the same torsos, named short (curves' titles)
-TORSO_NAMES = {"nature": "Nature DQN", "impala": "IMPALA", "impala-half": "half-width IMPALA"}
-IMPALA_CHANNELS = {"impala": (16, 32, 32), "impala-half": (8, 16, 16)}  # the channels of each stack
+TORSO_NAMES = {"nature": "Nature DQN", "impala": "IMPALA", "impala-half": "half-width IMPALA",
+               "impala-pooled": "pooled IMPALA"}
+IMPALA_CHANNELS = {"impala": (16, 32, 32), "impala-half": (8, 16, 16), "impala-pooled": (16, 32, 32)}  # each stack's
+POOLED_SIDE = {"impala-pooled": 6}  # the side its last maps are max-pooled to (the others keep their 11)
 
 
 def known_screen(screen):
@@ -243,17 +247,19 @@ class ResidualBlock(nn.Module):
         return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
 
 
-def impala_convolutions(stacks=IMPALA_CHANNELS["impala"]):
+def impala_convolutions(stacks=IMPALA_CHANNELS["impala"], pooled_side=None):
     """IMPALA's torso (Espeholt et al. 2018), as in Dopamine's IQN: per stack, a 3x3 convolution,
     a 3x3 max pool of stride 2 (84 -> 42 -> 21 -> 11) and two residual blocks; [B, 4, 84, 84] ->
-    [B, stacks[-1] * 11 * 11]."""
+    [B, stacks[-1] * 11 * 11]. With pooled_side, each of the last maps is max-pooled to that side
+    first (adaptively: windows of 2 or 3 cells), for [B, stacks[-1] * pooled_side ** 2]."""
     layers, channels_in = [], STACK
     for channels in stacks:
         layers += [nn.Conv2d(channels_in, channels, kernel_size=3, padding=1),
                    nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
                    ResidualBlock(channels), ResidualBlock(channels)]
         channels_in = channels
-    return layers + [nn.ReLU(), nn.Flatten()]
+    pooled = [nn.AdaptiveMaxPool2d(pooled_side)] if pooled_side else []
+    return layers + [nn.ReLU(), *pooled, nn.Flatten()]
 
 
 def torso_convolutions(torso):
@@ -261,8 +267,8 @@ def torso_convolutions(torso):
     if torso == "nature":
         return nature_convolutions(), 64 * 7 * 7
     if torso in IMPALA_CHANNELS:
-        stacks = IMPALA_CHANNELS[torso]
-        return impala_convolutions(stacks), stacks[-1] * 11 * 11
+        stacks, side = IMPALA_CHANNELS[torso], POOLED_SIDE.get(torso)
+        return impala_convolutions(stacks, side), stacks[-1] * (side or 11) ** 2
     raise ValueError(f"unknown torso {torso!r}")
 
 

@@ -65,7 +65,7 @@ HYPERPARAMETERS = (
     Option("head", "iqn", tuple(sorted(atari_model.HEADS)), "fixed", "qr: N quantiles at fixed fractions (QR-DQN); "
            "iqn: at sampled fractions (IQN)"),
     Option("torso", "impala", tuple(atari_model.TORSOS), "fixed", "the convolutions: the Nature DQN's 3, IMPALA's 15 "
-           "(residual; about 9 times the cost) or those at half the channels"),
+           "(residual; about 9 times the cost), those at half the channels, or IMPALA's max-pooled to 6x6"),
     Option("n_quantiles", 50, count, "fixed", "qr: quantiles of the return per action"),
     Option("n_taus", 8, count, "fixed", "iqn: fractions drawn per update for the online network's quantiles (N)"),
     Option("n_target_taus", 8, count, "fixed", "iqn: fractions drawn per update for the target's (N')"),

@@ -6,6 +6,8 @@
     python benchmarks/update_cost.py --batch-size 64 --teacher models/SpaceInvaders-v0.safetensors
                                                       # students of a network (distillation): QR-DQN and
                                                       # IQN (N' = 8) on the Nature and half-width IMPALA torsos
+    python benchmarks/update_cost.py --compare "" "--torso impala-pooled" "--batch-size 128 --train-every 32"
+                                                      # the trainer's options, each set beside the first's
 
 Random frames in a replay buffer of 16,000 transitions; each figure is the mean over --repeats
 calls after up to 5 to warm up. A student's update is timed twice: with every replayed state new to the
@@ -13,10 +15,18 @@ teacher, and with the teacher's quantiles of every state kept, as a run's buffer
 (training/distill.py), beside the teacher's pass over the 8 states that a step of 8 games stores.
 A run's update costs about the second plus the third times the states stored per update. Run it
 with nothing else busy on the cores.
+
+--compare times sets of bot_6_train's options (the defaults, with each set's changes) in turns, a
+round of each after the other, so that a machine whose speed drifts by a third from minute to
+minute (shared cores do) slows them alike. Per set: an update's least and median time over the
+rounds, and what learning and acting cost per agent step (an update per --train-every steps, one
+acting pass per step of --num-envs games), the step beside the first set's.
 """
 
 import argparse
 import os
+import shlex
+import statistics
 import sys
 import time
 
@@ -59,13 +69,41 @@ def labelled_replay(rng, student, n_envs=8, steps=64):
     return replay
 
 
-def timed(call, repeats):
-    for _ in range(min(5, repeats)):
+def timed(call, repeats, warm_up=5):
+    for _ in range(min(warm_up, repeats)):
         call()
     start = time.perf_counter()
     for _ in range(repeats):
         call()
     return (time.perf_counter() - start) / repeats * 1000
+
+
+def compared(option_sets, rounds, repeats, rng, replay):
+    """Rows of (options, update ms: least and median, acting ms, agent step ms: least), the sets timed in turns."""
+    learners = []
+    for text in option_sets:
+        options = bot_6_train.parse_args(shlex.split(text))
+        options.bf16 = atari_model.use_bf16(options.precision, torch.device("cpu"))
+        learner = bot_6_train.Learner(6, options, torch.device("cpu"))
+        stacks = np.zeros((options.num_envs, atari_model.STACK, 84, 84), np.uint8)
+        timed(lambda: learner.learn(replay), 2, warm_up=0)
+        learners.append((learner, options, stacks, [], []))
+    for _ in range(rounds):
+        for learner, options, stacks, updates, acts in learners:
+            updates.append(timed(lambda: learner.learn(replay), repeats, warm_up=0))
+            acts.append(timed(lambda: learner.act(stacks, 0.01, rng), repeats, warm_up=0))
+    rows = []
+    for (learner, options, stacks, updates, acts), text in zip(learners, option_sets):
+        step = min(updates) / options.train_every + min(acts) / options.num_envs
+        rows.append((text, min(updates), statistics.median(updates), min(acts), step))
+    return rows
+
+
+def print_compared(rows):
+    first_step = rows[0][-1]
+    for text, least, median, act, step in rows:
+        print(f"{text or '(the defaults)':40s} update {least:6.1f} ms (median {median:6.1f})   act {act:5.2f} ms   "
+              f"per agent step {step:5.2f} ms, {first_step / step:4.2f}x the first's speed", flush=True)
 
 
 def main(argv=None):
@@ -75,10 +113,15 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=40)
     parser.add_argument("--teacher", metavar="MODEL", default=None,
                         help="time students of this network instead (bot_6_train.py --teacher)")
+    parser.add_argument("--compare", nargs="+", metavar="OPTIONS", default=None,
+                        help="time these sets of bot_6_train options in turns instead (\"\" for its defaults)")
+    parser.add_argument("--rounds", type=int, default=8, help="--compare: rounds of --repeats calls for each set")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     replay = filled_replay(rng)
+    if args.compare:
+        return print_compared(compared(args.compare, args.rounds, args.repeats, rng, replay))
     stacks = np.zeros((8, 4, 84, 84), np.uint8)
     teacher = ["--teacher", args.teacher, "--screen", atari_model.load_model(args.teacher).screen] if args.teacher else []
     learning = distill.Student if args.teacher else bot_6_train.Learner

@@ -1,7 +1,10 @@
 """The benchmarks time the networks they name, whatever the trainer's defaults are."""
 
 import os
+import re
 import sys
+
+import pytest
 
 import bot_6_train
 from conftest import ROOT
@@ -35,6 +38,20 @@ def test_update_cost_times_every_network_it_names(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert [line.split(" update ")[0].strip() for line in lines] == [label for label, _ in update_cost.NETWORKS]
     assert all(float(line.split(" ms")[0].split()[-1]) > 0 for line in lines)
+
+
+def test_update_cost_compares_option_sets_per_agent_step(capsys):
+    """--compare: each set of the trainer's options builds its own learner; an agent step costs an
+    update per --train-every steps and an acting pass per step of --num-envs games."""
+    sets = ["--batch-size 2", "--batch-size 2 --train-every 32 --torso impala-pooled"]
+    update_cost.main(["--compare", *sets, "--repeats", "1", "--rounds", "2", "--threads", "1"])
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(" update ")[0].strip() for line in lines] == sets
+    for line, train_every in zip(lines, (16, 32)):
+        least, median, act, step, speed = map(float, re.findall(r"\d+\.\d+", line.split(" update ")[1]))
+        assert 0 < least <= median and act > 0
+        assert step == pytest.approx(least / train_every + act / 8, abs=0.01)
+    assert speed > 0 and lines[0].endswith("1.00x the first's speed")
 
 
 def test_play_speed_times_the_emulation_and_the_play(capsys):

@@ -387,6 +387,29 @@ def test_impala_torso_for_either_head(head, tmp_path):
         atari_model.network_from_config(dict(config, torso="resnet50"))
 
 
+def test_pooled_impala_torso_max_pools_the_last_maps_to_6x6(tmp_path):
+    """impala-pooled: the same weights as IMPALA's torso, its 32 maps of 11x11 max-pooled to 6x6
+    (windows of 2 or 3 cells) before the head: 1152 features; its file names it and loads back."""
+    torch.manual_seed(0)
+    config = {"n_actions": 6, "head": "iqn", "embedding_dim": 16, "n_act_taus": 4}
+    full = atari_model.network_from_config(dict(config, torso="impala"))
+    pooled = atari_model.network_from_config(dict(config, torso="impala-pooled"))
+    with torch.no_grad():  # same parameter names, shapes differ only where the head meets 1152 features
+        for name, weight in full.torso.state_dict().items():
+            pooled.torso.state_dict()[name].copy_(weight)
+    frames = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8)
+    maps = full.torso(atari_model.as_input(frames)).reshape(2, 32, 11, 11)
+    features = pooled.torso(atari_model.as_input(frames))
+    assert features.shape == (2, 1152)
+    assert torch.equal(features, torch.nn.functional.adaptive_max_pool2d(maps, 6).flatten(1))
+    assert pooled.hidden.in_features == 1152 and full.hidden.in_features == 3872
+    path = str(tmp_path / "pooled.safetensors")
+    atari_model.save_model(pooled, path, {"env": "SpaceInvaders-v0"})
+    loaded = atari_model.load_model(path)
+    assert loaded.config() == dict(config, torso="impala-pooled")
+    assert torch.equal(loaded.q_values(frames), pooled.q_values(frames))
+
+
 def test_the_progress_of_the_games_counts_every_frame(tmp_path, capsys):
     """on_frames reports each step's emulator frames, which add up to what play() returns; the bar
     shows the games finished, their mean and the frames so far, and the report lines stay on stdout."""
