@@ -281,7 +281,7 @@ def prepare_play(args, model_paths=()):
 def games_identity(args, model_paths, device):
     """What fixes the games a command plays, as a --games-file names it: a run that goes on
     from the file must ask for the same games."""
-    return {"models": [games_file.file_digest(path) for path in model_paths], "env": args.env,
+    return {"models": [bot_common.file_digest(path) for path in model_paths], "env": args.env,
             "seed": args.seed, "episodes": args.episodes, "epsilon": args.epsilon, "max_steps": args.max_steps,
             "screen": args.screen, "n_act_taus": args.n_act_taus, "arithmetic": atari_model.arithmetic(args.bf16),
             "device": device.type}

@@ -5,6 +5,7 @@
 # more) is imported by the functions that use it.
 import argparse
 import errno
+import hashlib
 import os
 import random
 import re
@@ -138,6 +139,15 @@ def atomic_write_text(path, text):
 
 
 # --- the tutorial's reports ----------------------------------------------------------------
+
+def file_digest(path):
+    """The SHA-256 of a file, in hex: which network a file holds, whatever its name now."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
 
 def report_line(rewards, episode):
     """The tutorial's training report for the episode rewards so far (any number >= 1).

@@ -28,7 +28,6 @@ files of older bot_6 (v1, v2: emulator states) are refused with a word to delete
 
 import array
 import contextlib
-import hashlib
 import json
 import os
 import signal
@@ -48,15 +47,6 @@ START_ANEW = "delete it to play the games from the start"
 
 class Stopped(Exception):
     """Ctrl-C or SIGTERM arrived during play(), and the games were written to the file first."""
-
-
-def file_digest(path):
-    """The SHA-256 of a file, in hex: the model a file was written for, whatever its name now."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 class GamesFile:

@@ -34,7 +34,6 @@ import torch
 import atari_model
 import bot_6_train
 import bot_common
-import games_file
 from training.options import Option
 
 # this variant's option (bot_6_train.py declares the others)
@@ -134,7 +133,7 @@ def policy_divergence(teacher_values, values, temperature=TEMPERATURE):
 def check_teacher(progress, teacher):
     """Note the teacher file's SHA-256 in the run's progress at its first start; refuse a resume
     whose teacher file is another network (replaced by a newer one, say)."""
-    digest = games_file.file_digest(teacher)
+    digest = bot_common.file_digest(teacher)
     if progress.setdefault("teacher_sha256", digest) != digest:
         raise bot_common.UserError(f"--teacher {teacher} is not the network this run began to learn (its SHA-256 "
                                    "differs): put that file back, or distil the new one in a new run")
