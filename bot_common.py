@@ -138,8 +138,6 @@ def atomic_write_text(path, text):
     atomic_write(path, write)
 
 
-# --- the tutorial's reports ----------------------------------------------------------------
-
 def file_digest(path):
     """The SHA-256 of a file, in hex: which network a file holds, whatever its name now."""
     digest = hashlib.sha256()
@@ -148,6 +146,8 @@ def file_digest(path):
             digest.update(block)
     return digest.hexdigest()
 
+
+# --- the tutorial's reports ----------------------------------------------------------------
 
 def report_line(rewards, episode):
     """The tutorial's training report for the episode rewards so far (any number >= 1).

@@ -78,13 +78,19 @@ def timed(call, repeats, warm_up=5):
     return (time.perf_counter() - start) / repeats * 1000
 
 
+def cpu_learner(argv, learning=bot_6_train.Learner):
+    """The trainer's learner (or a variant's) for these bot_6_train options, on the CPU in the
+    arithmetic --precision picks there."""
+    options = bot_6_train.parse_args(argv)
+    options.bf16 = atari_model.use_bf16(options.precision, torch.device("cpu"))
+    return learning(6, options, torch.device("cpu")), options
+
+
 def compared(option_sets, rounds, repeats, rng, replay):
     """Rows of (options, update ms: least and median, acting ms, agent step ms: least), the sets timed in turns."""
     learners = []
     for text in option_sets:
-        options = bot_6_train.parse_args(shlex.split(text))
-        options.bf16 = atari_model.use_bf16(options.precision, torch.device("cpu"))
-        learner = bot_6_train.Learner(6, options, torch.device("cpu"))
+        learner, options = cpu_learner(shlex.split(text))
         stacks = np.zeros((options.num_envs, atari_model.STACK, 84, 84), np.uint8)
         timed(lambda: learner.learn(replay), 2, warm_up=0)
         learners.append((learner, options, stacks, [], []))
@@ -126,9 +132,7 @@ def main(argv=None):
     teacher = ["--teacher", args.teacher, "--screen", atari_model.load_model(args.teacher).screen] if args.teacher else []
     learning = distill.Student if args.teacher else bot_6_train.Learner
     for name, network in STUDENTS if args.teacher else NETWORKS:
-        options = bot_6_train.parse_args(["--batch-size", str(args.batch_size), *network, *teacher])
-        options.bf16 = atari_model.use_bf16(options.precision, torch.device("cpu"))
-        learner = learning(6, options, torch.device("cpu"))
+        learner, _ = cpu_learner(["--batch-size", str(args.batch_size), *network, *teacher], learning)
         update = timed(lambda: learner.learn(replay), args.repeats)
         act = timed(lambda: learner.act(stacks, 0.01, rng), args.repeats)
         print(f"{name:20s} update (batch {args.batch_size}) {update:6.1f} ms   act (8 games) {act:5.2f} ms", flush=True)
