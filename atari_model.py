@@ -212,8 +212,9 @@ TORSOS = {
 # the same torsos, named short (curves' titles)
 TORSO_NAMES = {"nature": "Nature DQN", "impala": "IMPALA", "impala-half": "half-width IMPALA",
                "impala-pooled": "pooled IMPALA"}
-IMPALA_CHANNELS = {"impala": (16, 32, 32), "impala-half": (8, 16, 16), "impala-pooled": (16, 32, 32)}  # each stack's
-POOLED_SIDE = {"impala-pooled": 6}  # the side its last maps are max-pooled to (the others keep their 11)
+# the IMPALA torsos: each stack's channels, and the side the last maps are max-pooled to (None: they keep 11)
+IMPALA_SHAPES = {"impala": ((16, 32, 32), None), "impala-half": ((8, 16, 16), None),
+                 "impala-pooled": ((16, 32, 32), 6)}
 
 
 def known_screen(screen):
@@ -247,7 +248,7 @@ class ResidualBlock(nn.Module):
         return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
 
 
-def impala_convolutions(stacks=IMPALA_CHANNELS["impala"], pooled_side=None):
+def impala_convolutions(stacks=(16, 32, 32), pooled_side=None):
     """IMPALA's torso (Espeholt et al. 2018), as in Dopamine's IQN: per stack, a 3x3 convolution,
     a 3x3 max pool of stride 2 (84 -> 42 -> 21 -> 11) and two residual blocks; [B, 4, 84, 84] ->
     [B, stacks[-1] * 11 * 11]. With pooled_side, each of the last maps is max-pooled to that side
@@ -266,8 +267,8 @@ def torso_convolutions(torso):
     """The layers of a torso named in TORSOS, and how many features they give an 84x84 stack."""
     if torso == "nature":
         return nature_convolutions(), 64 * 7 * 7
-    if torso in IMPALA_CHANNELS:
-        stacks, side = IMPALA_CHANNELS[torso], POOLED_SIDE.get(torso)
+    if torso in IMPALA_SHAPES:
+        stacks, side = IMPALA_SHAPES[torso]
         return impala_convolutions(stacks, side), stacks[-1] * (side or 11) ** 2
     raise ValueError(f"unknown torso {torso!r}")
 

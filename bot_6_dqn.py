@@ -53,29 +53,27 @@ def play(network, episodes, seed, env_id=ENV_ID, epsilon=EVAL_EPSILON, device="c
     in progress, their steps are played again first (reported as the unbroken run did), and the
     games go on from there.
     """
-    games = side_by_side.Games(env_id, network.screen, episodes, seed, MAX_PARALLEL, max_steps)
-    if network.n_actions != games.n_actions:
-        games.close()
-        raise atari_model.ModelError(
-            f"the model has {network.n_actions} actions but {env_id} has {games.n_actions}: pick its own --env")
-    rng = np.random.default_rng(seed)
-    video, values = [games.first_screen] if record else [], []  # game 0's screens; its predictions and actions
-    if kept_games is not None:  # the steps an earlier run played, played again; those from now on, kept
-        kept_games.follow(games, rng, on_game_end, on_frames)
-    while games.active:
-        if kept_games is not None and kept_games.due():  # the games as they stand, every few minutes and at a stop
-            kept_games.save()
-        quantiles = predict_quantiles(network, torch.from_numpy(games.stack.frames[games.active]).to(device), bf16)
-        actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
-        explore = rng.random(len(actions)) < epsilon
-        actions[explore] = rng.integers(games.n_actions, size=int(explore.sum()))
-        if show_values and games.playing(0):
-            values.append((quantiles[0].cpu().numpy(), int(actions[0])))
-        played = games.step(actions, on_game_end, video.append if record else None)
-        if on_frames:
-            on_frames(played)
-    action_names = games.envs[0].unwrapped.get_action_meanings()
-    games.close()
+    with side_by_side.Games(env_id, network.screen, episodes, seed, MAX_PARALLEL, max_steps) as games:
+        if network.n_actions != games.n_actions:
+            raise atari_model.ModelError(
+                f"the model has {network.n_actions} actions but {env_id} has {games.n_actions}: pick its own --env")
+        rng = np.random.default_rng(seed)
+        video, values = [games.first_screen] if record else [], []  # game 0's screens; its predictions and actions
+        if kept_games is not None:  # the steps an earlier run played, played again; those from now on, kept
+            kept_games.follow(games, rng, on_game_end, on_frames)
+        while games.active:
+            if kept_games is not None and kept_games.due():  # the games as they stand, every few minutes and at a stop
+                kept_games.save()
+            quantiles = predict_quantiles(network, torch.from_numpy(games.stack.frames[games.active]).to(device), bf16)
+            actions = quantiles.mean(dim=2).argmax(dim=1).cpu().numpy()  # Q(s, a): the mean of the quantiles
+            explore = rng.random(len(actions)) < epsilon
+            actions[explore] = rng.integers(games.n_actions, size=int(explore.sum()))
+            if show_values and games.playing(0):
+                values.append((quantiles[0].cpu().numpy(), int(actions[0])))
+            played = games.step(actions, on_game_end, video.append if record else None)
+            if on_frames:
+                on_frames(played)
+        action_names = games.envs[0].unwrapped.get_action_meanings()
     if record:
         if show_values:
             import value_panel

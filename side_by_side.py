@@ -125,3 +125,9 @@ class Games:
     def close(self):
         for env in self.envs:
             env.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

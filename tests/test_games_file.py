@@ -201,6 +201,20 @@ def test_a_stop_during_the_replay_keeps_the_file_as_it_was(untrained, tmp_path):
     assert open(path, "rb").read() == before
 
 
+def test_a_play_stopped_in_its_games_or_in_their_replay_closes_its_environments(untrained, tmp_path, monkeypatch):
+    """Compare plays model after model in one process: a stop must not leave emulators open."""
+    network, path = atari_model.load_model(untrained), str(tmp_path / "games.safetensors")
+    closed, close = [], side_by_side.Games.close
+    monkeypatch.setattr(side_by_side.Games, "close", lambda games: closed.append(len(games.envs)) or close(games))
+    with pytest.raises(games_file.Stopped):  # stopped while it plays
+        bot_6_dqn.play(network, 2, 0, max_steps=50, kept_games=stop_at(games_file.GamesFile(path, {}), 30))
+    kept_games = games_file.GamesFile(path, {})
+    kept_games.stopping.append(signal.SIGINT)
+    with pytest.raises(games_file.Stopped):  # stopped while it plays the kept steps again
+        bot_6_dqn.play(network, 2, 0, max_steps=50, kept_games=kept_games)
+    assert closed == [2, 2]
+
+
 def stop_the_command_at(monkeypatch, call):
     """Make the next command with a --games-file stop (as at a Ctrl-C) at its call-th check of due()."""
     opened = games_file.GamesFile.__init__
