@@ -248,7 +248,7 @@ class ResidualBlock(nn.Module):
         return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
 
 
-def impala_convolutions(stacks=(16, 32, 32), pooled_side=None):
+def impala_convolutions(stacks, pooled_side=None):
     """IMPALA's torso (Espeholt et al. 2018), as in Dopamine's IQN: per stack, a 3x3 convolution,
     a 3x3 max pool of stride 2 (84 -> 42 -> 21 -> 11) and two residual blocks; [B, 4, 84, 84] ->
     [B, stacks[-1] * 11 * 11]. With pooled_side, each of the last maps is max-pooled to that side

@@ -189,29 +189,20 @@ def test_a_replay_that_does_not_come_to_the_games_kept_is_refused(untrained, tmp
         bot_6_dqn.play(network, **games)  # the file untouched goes on to the unbroken games
 
 
-def test_a_stop_during_the_replay_keeps_the_file_as_it_was(untrained, tmp_path):
-    network, path = atari_model.load_model(untrained), str(tmp_path / "games.safetensors")
-    with pytest.raises(games_file.Stopped):
-        bot_6_dqn.play(network, 2, 0, max_steps=50, kept_games=stop_at(games_file.GamesFile(path, {}), 30))
-    before = open(path, "rb").read()
-    kept_games = games_file.GamesFile(path, {})
-    kept_games.stopping.append(signal.SIGINT)
-    with pytest.raises(games_file.Stopped):
-        bot_6_dqn.play(network, 2, 0, max_steps=50, kept_games=kept_games)
-    assert open(path, "rb").read() == before
-
-
-def test_a_play_stopped_in_its_games_or_in_their_replay_closes_its_environments(untrained, tmp_path, monkeypatch):
-    """Compare plays model after model in one process: a stop must not leave emulators open."""
+def test_a_stop_during_the_replay_keeps_the_file_as_it_was_and_closes_the_emulators(untrained, tmp_path, monkeypatch):
+    """Each stop, in the games and in the replay of the kept steps, closes the slots' environments:
+    compare plays model after model in one process."""
     network, path = atari_model.load_model(untrained), str(tmp_path / "games.safetensors")
     closed, close = [], side_by_side.Games.close
     monkeypatch.setattr(side_by_side.Games, "close", lambda games: closed.append(len(games.envs)) or close(games))
     with pytest.raises(games_file.Stopped):  # stopped while it plays
         bot_6_dqn.play(network, 2, 0, max_steps=50, kept_games=stop_at(games_file.GamesFile(path, {}), 30))
+    before = open(path, "rb").read()
     kept_games = games_file.GamesFile(path, {})
     kept_games.stopping.append(signal.SIGINT)
     with pytest.raises(games_file.Stopped):  # stopped while it plays the kept steps again
         bot_6_dqn.play(network, 2, 0, max_steps=50, kept_games=kept_games)
+    assert open(path, "rb").read() == before
     assert closed == [2, 2]
 
 
