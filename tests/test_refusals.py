@@ -145,7 +145,7 @@ def test_save_score_that_fails_at_the_end_leaves_the_card_and_says_the_score(run
 
 # --- 3. a training run's logs on a full disk -------------------------------------------------------
 
-def test_training_logs_on_a_full_disk_are_one_line_and_leave_no_empty_run(run_here, tmp_path, monkeypatch):
+def test_training_logs_on_a_full_disk_are_one_line_and_remove_only_their_own_folder(run_here, tmp_path, monkeypatch):
     from training import logs
 
     out = tmp_path / "run"
@@ -162,6 +162,10 @@ def test_training_logs_on_a_full_disk_are_one_line_and_leave_no_empty_run(run_he
     line = last_line(failed)
     assert line.startswith(f"error: {logs.train_log(str(out))} could not be written (No space left on device)")
     assert not out.exists()  # no empty run folder left behind
+    out.mkdir()  # but a folder the user made stays, empty as it came
+    failed = run_here("bot_6_train.py", "--out", out, *[str(a) for a in TINY], "--num-envs", 1)
+    assert failed.returncode == 1 and "is removed" not in last_line(failed)
+    assert out.is_dir() and not any(out.iterdir())
 
 
 # --- 5. output that cannot be written ------------------------------------------------------------------

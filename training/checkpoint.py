@@ -204,7 +204,7 @@ def begin(args):
     if "refill" in args.explicit and not args.resume:  # a recipe's refill is for the run's resumes
         raise bot_common.UserError("--refill is for --resume: a new run stores --learning-starts steps "
                                    "before learning")
-    check_out(args.out)
+    args.out_made = check_out(args.out)  # only a folder made here is removed if its logs cannot be written
     state = None
     if args.resume:
         state = load(args.out)
@@ -219,7 +219,8 @@ def begin(args):
 
 
 def check_out(out):
-    """--out must be a folder this process can write in (made if missing), before any long work."""
+    """--out must be a folder this process can write in, before any long work. Makes it if missing;
+    True when it did (a folder made here may be removed again if the run writes nothing in it)."""
     if os.path.exists(out) and not os.path.isdir(out):
         raise bot_common.UserError(f"--out {out} is a file, not a folder: pick another --out")
     made = not os.path.exists(out)
@@ -231,6 +232,7 @@ def check_out(out):
             os.rmdir(out)  # a folder made here for nothing
         raise bot_common.UserError(f"--out {out}: cannot write there ({bot_common.why(error)}); "
                                    "pick another --out") from None
+    return made
 
 
 def restore(state, learner, rng, args):

@@ -30,12 +30,12 @@ def curve(out):
     return os.path.join(out, "learning_curve.png")
 
 
-def start_logs(out, step, schedules):
+def start_logs(out, step, schedules, out_made=False):
     """Keep log rows up to `step` (the checkpoint's): the curve stays continuous over resumes.
 
     Rows written before a scheduled option's column existed get the value of its schedule. A log
     that cannot be written (a full disk) gives a UserError, the logs left as they were; a new run's
-    folder, empty then, is removed."""
+    folder, empty then, is removed if this run made it (`out_made`): a folder the user made stays."""
     for path, fields in ((train_log(out), TRAIN_FIELDS), (eval_log(out), EVAL_FIELDS)):
         rows = [r for r in read_rows(path) if int(r["step"]) <= step] if os.path.exists(path) else []
         for key in options.SCHEDULED:
@@ -53,7 +53,7 @@ def start_logs(out, step, schedules):
             bot_common.atomic_write(path, write)
         except OSError as error:
             removed = ""
-            if step == 0 and os.path.isdir(out) and not os.listdir(out):  # nothing of a run in it: no run
+            if out_made and step == 0 and os.path.isdir(out) and not os.listdir(out):  # nothing of a run in it
                 try:
                     os.rmdir(out)
                     removed = f"; the new run's folder {out} is removed"

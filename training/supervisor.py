@@ -22,7 +22,7 @@ class Supervisor:
         # the same run goes several times slower on a CPU without fast bf16: say which arithmetic it got
         print(f"training on {model_files.note_machine(progress, args)} (--precision {args.precision})",
               file=sys.stderr, flush=True)
-        logs.start_logs(args.out, progress["step"], args.schedules)
+        logs.start_logs(args.out, progress["step"], args.schedules, args.out_made)
         model_files.note_missing_best(args, progress)
         self.stopwatch = logs.Stopwatch(progress)
         self.window = logs.LogWindow(progress["step"], self.stopwatch)
