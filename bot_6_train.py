@@ -371,7 +371,7 @@ def train(args):
     supervisor = Supervisor(args, progress, learner, rng, device)  # logs, evaluations, checkpoints; notes Ctrl-C
     try:
         while progress["step"] < args.steps and not supervisor.stopping and not supervisor.out_of_time():  # (2)
-            replay = options.follow_schedules(args, progress, learner, games, replay, rng)
+            replay = options.follow_schedules(args, progress, learner, games, replay, rng, supervisor.hours())
             epsilon = epsilon_at(progress["step"], args)
             actions = learner.act(games.stack.frames, epsilon, rng)
             ended_scores, frames_played = games.step(actions, replay)

@@ -619,6 +619,38 @@ def test_recipe_fixes_a_whole_run_and_its_schedules(run_here, tmp_path):
     assert [s for s in rows if s > 2400 and not rows[s]["loss"]] == [2800, 3200] and rows[3600]["loss"]
 
 
+def test_a_schedule_point_in_hours_becomes_a_step_once_the_run_has_trained_that_long(run_here, tmp_path,
+                                                                                     monkeypatch):
+    """A point ["1.5h", v] waits for the training hours and for the points before it, then is kept
+    as the step it fell at; one not reached stays in hours, and a value given anew drops it."""
+    from training.supervisor import Supervisor
+
+    monkeypatch.setattr(Supervisor, "hours", lambda self: self.progress["step"] / 1000)  # an hour a 1000 steps
+    recipe = tmp_path / "recipe.json"
+    schedule = [[0, 1e-4], [800, 5e-5], ["0.5h", 3e-5], ["1.5h", 2e-5], ["1000h", 1e-5]]
+    recipe.write_text(json.dumps({"about": "a test", "options": {**RECIPE_TINY, "learning_rate": schedule}}))
+    out = tmp_path / "run"
+    result = run_here("bot_6_train.py", "--recipe", recipe, "--out", out, "--threads", 1)
+    assert result.returncode == 0, result.stderr
+    # 0.5 hours had passed at step 500: the point waits for the one at step 800 to apply first
+    for message in ("learning rate 5e-05 -> 3e-05 from step 804 (scheduled at 0.5 training hours)",
+                    "learning rate 3e-05 -> 2e-05 from step 1500 (scheduled at 1.5 training hours)"):
+        assert message in result.stderr
+    assert [float(r["learning_rate"]) for r in read_rows(out / "train_log.csv")] == [1e-4, 1e-4, 3e-5, 2e-5, 2e-5, 2e-5]
+    reached = [[0, 1e-4], [800, 5e-5], [804, 3e-5], [1500, 2e-5]]
+    assert read_checkpoint(out)["progress"]["learning_rate_schedule"] == reached + [["1000h", 1e-5]]
+    assert json.loads(recipe.read_text())["options"]["learning_rate"] == schedule  # the recipe stays as written
+    card = atari_model.read_card(str(out / "evaluated" / "step-000002400.safetensors"))
+    assert card["learning_rate_schedule"] == reached and card["training_options"]["learning_rate"] == 2e-5
+    resumed = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 2800, "--threads", 1)
+    assert resumed.returncode == 0, resumed.stderr
+    assert read_checkpoint(out)["progress"]["learning_rate_schedule"] == reached + [["1000h", 1e-5]]
+    anew = run_here("bot_6_train.py", "--out", out, "--resume", "--steps", 3200, "--learning-rate", 3e-5,
+                    "--threads", 1)
+    assert anew.returncode == 0, anew.stderr
+    assert read_checkpoint(out)["progress"]["learning_rate_schedule"] == reached + [[2800, 3e-5]]
+
+
 @pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(ROOT, "recipes", "*.json"))),
                          ids=os.path.basename)
 def test_every_committed_recipe_reads(path):
@@ -650,6 +682,11 @@ def test_every_committed_recipe_reads(path):
     ('{"options": {"learning_rate": [[0, 1e-4], [null, 5e-5]]}}', "whole-number steps"),
     ('{"options": {"learning_rate": [[0, 1e-4], [true, 5e-5]]}}', "whole-number steps"),
     ('{"options": {"learning_rate": [[0, 1e-4], [1000.5, 5e-5]]}}', "whole-number steps"),
+    ('{"options": {"learning_rate": [[0, 1e-4], ["6h", 5e-5], [100, 2e-5]]}}', "then any points in training hours"),
+    ('{"options": {"learning_rate": [[0, 1e-4], ["6h", 5e-5], ["5h", 2e-5]]}}', "training hours, rising"),
+    ('{"options": {"learning_rate": [[0, 1e-4], ["-1h", 5e-5]]}}', "training hours"),
+    ('{"options": {"learning_rate": [[0, 1e-4], ["6", 5e-5]]}}', "training hours"),
+    ('{"options": {"learning_rate": [["0h", 1e-4]]}}', "the first at step 0"),
     ('{"options": {"env": [[0, "SpaceInvaders-v0"]]}}', "env takes one value, not a list"),
     ('{"options": {"model_name": 5}}', "model_name: expected a name in quotes, not 5")])
 def test_bad_recipes_are_one_line_errors(run_here, tmp_path, content, message):

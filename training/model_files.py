@@ -95,8 +95,8 @@ def model_card(args, progress):
 
 def learned_under(points, trained_step):
     """The points of a [[step, value], ...] list that the network learned under: the first, and
-    those from before its last update."""
-    return [point for n, point in enumerate(points) if n == 0 or point[0] < trained_step]
+    those from before its last update (a point in training hours not yet reached is none)."""
+    return [point for n, point in enumerate(points) if n == 0 or isinstance(point[0], int) and point[0] < trained_step]
 
 
 def evaluate(learner, args, progress, stopwatch, device):

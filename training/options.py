@@ -12,8 +12,10 @@ What a resume does with an option is its kind:
 * adjustable: decides only how long the run goes and what is logged, measured and written: kept
   in the checkpoint; given with --resume, a value replaces the checkpoint's.
 * scheduled: steers learning and may follow a schedule, a list of points [step, value] (the first
-  at step 0; a point [S, v] applies to the steps after S); given with --resume, a value becomes a
-  new point of its schedule from the checkpoint's step on (the schedule's later points are dropped).
+  at step 0; a point [S, v] applies to the steps after S), then points in training hours ["6.4h",
+  v]: once the run has trained that long (and passed the points before it) such a point becomes
+  one at the step reached, kept so in the checkpoint; given with --resume, a value becomes a new
+  point of its schedule from the checkpoint's step on (the schedule's later points are dropped).
 * command: this command's only (where to write, how many threads): not kept, not in a recipe.
 
 Where an option's value comes from, first match wins: the command line; on --resume, the run's
@@ -31,7 +33,9 @@ starts, and one command replays it.
 import argparse
 import functools
 import importlib
+import itertools
 import json
+import math
 import os
 import sys
 import typing
@@ -158,7 +162,9 @@ def parse_args(argv, hp):
             setattr(args, key, recipe.get(key, parser.get_default(key)))
     for key in scheduled_options():
         value = getattr(args, key)
-        args.schedules[key] = [[0, value]] if key in args.explicit or not isinstance(value, list) else value
+        # a copy: a point in hours becomes a step's in the run's schedule, not in the recipe or the default
+        args.schedules[key] = [[0, value]] if key in args.explicit or not isinstance(value, list) else \
+            [list(point) for point in value]
         setattr(args, key, args.schedules[key][0][1])
     if args.model_name is None:  # the best network is named after its game (a resume reads the run's own name)
         args.model_name = args.env
@@ -190,12 +196,10 @@ def read_recipe(path, parser, inside=()):
         if isinstance(value, list) and key not in scheduled_options():
             refuse(f"{key} takes one value, not a list: only {', '.join(scheduled_options())} follow a schedule")
         points = value if key in scheduled_options() and isinstance(value, list) else [[0, value]]
-        steps = [p[0] if isinstance(p, list) and len(p) == 2 else None for p in points]
-        # a step is a whole number: JSON's true, 1000.5, "a" and null are none
-        if not points or any(type(step) is not int for step in steps) or steps[0] != 0 or \
-                steps != sorted(set(steps)):
+        if not is_schedule(points):
             refuse(f"the schedule of {key} needs points [step, value], whole-number steps, the first at step 0, "
-                   f"steps rising (as in [[0, 0.0001], [8000000, 2.5e-05]]), not {json.dumps(value)[:60]}")
+                   f"steps rising, then any points in training hours, rising (as in [[0, 0.0001], [3500000, "
+                   f'2.5e-05]] or [[0, 0.0001], ["6.4h", 2.5e-05]]), not {json.dumps(value)[:60]}')
         for point in points:
             point[1] = checked_value(actions[key], point[1], refuse)
         options[key] = points if key in scheduled_options() and isinstance(value, list) else points[0][1]
@@ -208,6 +212,27 @@ def read_recipe(path, parser, inside=()):
     if os.path.abspath(base_path) in inside + (os.path.abspath(path),):
         refuse(f'"from": {base} starts from this recipe itself')
     return {**read_recipe(base_path, parser, inside + (os.path.abspath(path),)), **options}
+
+
+def point_hours(start):
+    """The training hours of a schedule point given in hours ("6.4h"); None for any other start."""
+    if not (isinstance(start, str) and start.endswith("h")):
+        return None
+    try:
+        hours = float(start[:-1])
+    except ValueError:
+        return None
+    return hours if math.isfinite(hours) and hours > 0 else None
+
+
+def is_schedule(points):
+    """Points [start, value]: whole-number steps rising from 0, then any in training hours, rising."""
+    starts = [p[0] if isinstance(p, list) and len(p) == 2 else None for p in points]
+    # a step is a whole number: JSON's true, 1000.5, "a" and null are none
+    steps = list(itertools.takewhile(lambda start: type(start) is int, starts))
+    hours = [point_hours(start) for start in starts[len(steps):]]
+    return bool(steps) and steps[0] == 0 and steps == sorted(set(steps)) and None not in hours and \
+        hours == sorted(set(hours))
 
 
 def checked_value(action, value, refuse):
@@ -249,19 +274,32 @@ def from_checkpoint(args, state, renew=True):
         if key in given_anew and scheduled_value(schedule, progress["step"] + 1) != getattr(args, key):
             print(f"{name} {scheduled_value(schedule, progress['step'] + 1)} -> {getattr(args, key)} "
                   f"from step {progress['step']}", file=sys.stderr, flush=True)
-            schedule = [point for point in schedule if point[0] < progress["step"] or point[0] == 0]
+            schedule = [point for point in schedule  # the points before the resume's step, none in hours
+                        if isinstance(point[0], int) and (point[0] < progress["step"] or point[0] == 0)]
             schedule.append([progress["step"], getattr(args, key)])
         args.schedules[key] = schedule
         setattr(args, key, scheduled_value(schedule, progress["step"] + 1))
 
 
 def scheduled_value(schedule, step):
-    """The value in use for the steps leading up to `step` (a change at step S applies after S)."""
+    """The value in use for the steps leading up to `step` (a change at step S applies after S;
+    a point in hours, not yet reached, applies to none)."""
     current = schedule[0][1]
     for start, value in schedule:
-        if start < step:
+        if isinstance(start, int) and start < step:
             current = value
     return current
+
+
+def reach_hours(schedule, step, hours):
+    """The first point in training hours of a schedule, once `hours` have passed it and `step` has
+    passed every point at a step, becomes a point at `step`; returns its hours, or None."""
+    due = next((n for n, point in enumerate(schedule) if not isinstance(point[0], int)), None)
+    if due is None or hours < point_hours(schedule[due][0]) or schedule[due - 1][0] >= step:
+        return None
+    at_hours = point_hours(schedule[due][0])
+    schedule[due] = [step, schedule[due][1]]
+    return at_hours
 
 
 def run_options(args):
@@ -269,15 +307,17 @@ def run_options(args):
     return {key: getattr(args, key) for key in run_option_names()}
 
 
-def follow_schedules(args, progress, learner, games, replay, rng):
+def follow_schedules(args, progress, learner, games, replay, rng, hours):
     """Apply the scheduled options' values for the step about to be played (bot_6_train's loop
-    calls it before each step); return the replay buffer to use."""
+    calls it before each step, with the run's training hours so far); return the replay buffer."""
     for key, (name, _) in scheduled_options().items():
+        at_hours = reach_hours(args.schedules[key], progress["step"], hours)  # a point in hours becomes a step's
         value = scheduled_value(args.schedules[key], progress["step"] + args.num_envs)
         if value == getattr(args, key):
             continue
-        print(f"{name} {getattr(args, key)} -> {value} from step {progress['step']} (scheduled)", file=sys.stderr,
-              flush=True)
+        when = f" at {at_hours:g} training hours" if at_hours else ""
+        print(f"{name} {getattr(args, key)} -> {value} from step {progress['step']} (scheduled{when})",
+              file=sys.stderr, flush=True)
         setattr(args, key, value)
         if key == "learning_rate":
             for group in learner.optimizer.param_groups:

@@ -59,6 +59,10 @@ class Supervisor:
         if (self.stopwatch.hours() - self.last_checkpoint) * 60 > args.checkpoint_minutes:
             self.checkpoint()
 
+    def hours(self):
+        """The run's training hours so far, over all its starts."""
+        return self.stopwatch.hours()
+
     def out_of_time(self):
         return self.args.hours is not None and self.stopwatch.hours() >= self.args.hours
 
