@@ -80,9 +80,11 @@ def model_card(args, progress):
     """What the JSON card beside a model says of its training: how far the network had learned
     (a network evaluated while the buffer refills is the one of the last update, before the
     start), and the options and schedules it learned with (a schedule's points after its last
-    update are left out, and so are the machines of starts after it)."""
+    update are left out, those in training hours not yet reached too, and so are the machines of
+    starts after it)."""
     trained = checkpoint.trained_so_far(progress)
-    schedules = {key + "_schedule": learned_under(args.schedules[key], trained["step"]) for key in options.SCHEDULED}
+    schedules = {key + "_schedule": learned_under(list(filter(options.at_step, args.schedules[key])), trained["step"])
+                 for key in options.SCHEDULED}
     run_options = options.run_options(args)
     run_options.update({key: schedules[key + "_schedule"][-1][1] for key in options.SCHEDULED})
     return {"env": args.env, "trained_steps": trained["step"], "trained_frames": trained["frames"],
@@ -95,8 +97,8 @@ def model_card(args, progress):
 
 def learned_under(points, trained_step):
     """The points of a [[step, value], ...] list that the network learned under: the first, and
-    those from before its last update (a point in training hours not yet reached is none)."""
-    return [point for n, point in enumerate(points) if n == 0 or isinstance(point[0], int) and point[0] < trained_step]
+    those from before its last update."""
+    return [point for n, point in enumerate(points) if n == 0 or point[0] < trained_step]
 
 
 def evaluate(learner, args, progress, stopwatch, device):

@@ -274,30 +274,35 @@ def from_checkpoint(args, state, renew=True):
         if key in given_anew and scheduled_value(schedule, progress["step"] + 1) != getattr(args, key):
             print(f"{name} {scheduled_value(schedule, progress['step'] + 1)} -> {getattr(args, key)} "
                   f"from step {progress['step']}", file=sys.stderr, flush=True)
-            schedule = [point for point in schedule  # the points before the resume's step, none in hours
-                        if isinstance(point[0], int) and (point[0] < progress["step"] or point[0] == 0)]
+            schedule = [point for point in filter(at_step, schedule)  # before the resume's step; none in hours
+                        if point[0] < progress["step"] or point[0] == 0]
             schedule.append([progress["step"], getattr(args, key)])
         args.schedules[key] = schedule
         setattr(args, key, scheduled_value(schedule, progress["step"] + 1))
+
+
+def at_step(point):
+    """Whether a schedule's point is at a step; the others are in training hours, not yet reached."""
+    return isinstance(point[0], int)
 
 
 def scheduled_value(schedule, step):
     """The value in use for the steps leading up to `step` (a change at step S applies after S;
     a point in hours, not yet reached, applies to none)."""
     current = schedule[0][1]
-    for start, value in schedule:
-        if isinstance(start, int) and start < step:
-            current = value
+    for point in filter(at_step, schedule):
+        if point[0] < step:
+            current = point[1]
     return current
 
 
 def reach_hours(schedule, step, hours):
     """The first point in training hours of a schedule, once `hours` have passed it and `step` has
     passed every point at a step, becomes a point at `step`; returns its hours, or None."""
-    due = next((n for n, point in enumerate(schedule) if not isinstance(point[0], int)), None)
-    if due is None or hours < point_hours(schedule[due][0]) or schedule[due - 1][0] >= step:
+    due = next((n for n, point in enumerate(schedule) if not at_step(point)), None)
+    at_hours = None if due is None else point_hours(schedule[due][0])
+    if at_hours is None or hours < at_hours or schedule[due - 1][0] >= step:
         return None
-    at_hours = point_hours(schedule[due][0])
     schedule[due] = [step, schedule[due][1]]
     return at_hours
 

@@ -64,7 +64,7 @@ class Supervisor:
         return self.stopwatch.hours()
 
     def out_of_time(self):
-        return self.args.hours is not None and self.stopwatch.hours() >= self.args.hours
+        return self.args.hours is not None and self.hours() >= self.args.hours
 
     def checkpoint(self):
         self.stopwatch.bank()
