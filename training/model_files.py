@@ -83,7 +83,7 @@ def model_card(args, progress):
     update are left out, those in training hours not yet reached too, and so are the machines of
     starts after it)."""
     trained = checkpoint.trained_so_far(progress)
-    schedules = {key + "_schedule": learned_under(list(filter(options.at_step, args.schedules[key])), trained["step"])
+    schedules = {key + "_schedule": learned_under(filter(options.at_step, args.schedules[key]), trained["step"])
                  for key in options.SCHEDULED}
     run_options = options.run_options(args)
     run_options.update({key: schedules[key + "_schedule"][-1][1] for key in options.SCHEDULED})
